@@ -1,0 +1,3 @@
+from smlib.cli import main
+
+raise SystemExit(main())
