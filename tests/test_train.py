@@ -1,0 +1,348 @@
+"""The trainer: overfitting, bit-exact resume, atomic checkpoints, the NaN guard, ablation
+switches, load_run, bad input, the CLI and 2-rank DDP. Tiny models on the real 56-file data."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from smlib import cli, losses
+from smlib import train as T
+from smlib.data import PreparedData, WindowSet, load_dataset
+from smlib.errors import CheckpointError, DataError, SmlibError
+from smlib.models import Denoiser, ModelConfig
+
+TINY = ModelConfig(width=16, width_mult=(1, 2), attention_levels=(1,), n_heads=2, cond_dim=32,
+                   head_width=16, norm_groups=8, disc_width=16)
+
+
+def tiny_config(**changes) -> T.TrainConfig:
+    base = T.TrainConfig(model=TINY, batch_size=8, lr=1e-3, max_steps=6, checkpoint_every=3,
+                         log_every=1, seed=3, device="cpu")
+    return dataclasses.replace(base, **changes)
+
+
+def subset(data: PreparedData, n: int) -> PreparedData:
+    """The first ``n`` training windows only (a fixed batch when ``n`` = batch size)."""
+    w = data.train
+    first = WindowSet(w.windows[:n], w.styles[:n], w.contents[:n], w.clips[:n])
+    return dataclasses.replace(data, train=first)
+
+
+@pytest.fixture(scope="module")
+def xia(bvh_dir: Path, tmp_path_factory) -> PreparedData:
+    return load_dataset(bvh_dir, progress=False, cache_dir=tmp_path_factory.mktemp("prepared"))
+
+
+@pytest.fixture(scope="module")
+def small(xia: PreparedData) -> PreparedData:
+    return subset(xia, 16)
+
+
+@pytest.fixture(scope="module")
+def npz(xia: PreparedData, tmp_path_factory) -> Path:
+    return subset(xia, 32).save(tmp_path_factory.mktemp("npz") / "small.npz")
+
+
+def states_equal(a: dict, b: dict) -> bool:
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and torch.equal(a, b)
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(states_equal(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(states_equal(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+# ----------------------------------------------------------------------------- config
+
+
+def test_presets_and_config_round_trip():
+    for name in T.PRESETS:
+        cfg = T.TrainConfig.preset(name)
+        assert cfg.lr == 2e-4 and cfg.betas == (0.9, 0.999) and cfg.eps == 1e-8  # Table 1
+        assert cfg.disc_lr == 1e-4 and cfg.ema_decay == 0.9999 and cfg.diffusion_steps == 1000
+        values = json.loads(json.dumps(cfg.to_dict()))
+        assert T.TrainConfig.from_dict(values) == cfg
+    assert T.TrainConfig.preset("gpu").batch_size == 128
+    with pytest.raises(SmlibError, match="valid presets: cpu, gpu"):
+        T.TrainConfig.preset("laptop")
+    with pytest.raises(SmlibError, match="unknown TrainConfig keys"):
+        T.TrainConfig.from_dict({"learning_rate": 1.0})
+    with pytest.raises(SmlibError, match="timestep_sampling"):
+        dataclasses.replace(T.TrainConfig(), timestep_sampling="stratified").validate()
+
+
+def test_fast_mode_shrinks_steps(monkeypatch):
+    monkeypatch.setenv("SMLIB_FAST", "0")
+    full = T.TrainConfig.preset("cpu").max_steps
+    monkeypatch.setenv("SMLIB_FAST", "1")
+    assert T.TrainConfig.preset("cpu").max_steps < full
+
+
+def test_switches_and_baselines_choose_the_terms():
+    cfg = T.TrainConfig(model=TINY)
+    assert T.active_terms(cfg) == ["noise", "root", "foot", "velocity", "acceleration", "adversarial"]
+    off = T.apply_switches(cfg, no_foot=True, no_root=True, no_physical=True, no_disc=True)
+    assert T.active_terms(off) == ["noise"]
+    ddpm = T.apply_switches(cfg, baseline="ddpm")
+    assert T.active_terms(ddpm) == ["noise"] and not ddpm.model.multitask
+    findlay = T.apply_switches(cfg, baseline="findlay")
+    assert T.active_terms(findlay) == ["noise", "adversarial"]
+    assert not findlay.model.multitask and findlay.model.attention_levels == ()
+    with pytest.raises(SmlibError, match="valid baselines: ddpm, findlay"):
+        T.apply_switches(cfg, baseline="mdm")
+
+
+def test_epoch_batches_reshuffle_and_shard():
+    batches = T.EpochBatches(10, 3, seed=1)
+    epoch0 = torch.cat([batches(s) for s in range(3)])
+    epoch1 = torch.cat([batches(s) for s in range(3, 6)])
+    assert len(set(epoch0.tolist())) == 9 and not torch.equal(epoch0, epoch1)  # B12 fixed
+    assert torch.equal(T.EpochBatches(10, 3, seed=1)(4), batches(4))  # a pure function of the step
+    ranks = [T.EpochBatches(10, 2, seed=1, rank=r, world=2) for r in range(2)]
+    shards = [set(torch.cat([b(s) for s in range(2)]).tolist()) for b in ranks]
+    assert not shards[0] & shards[1] and len(shards[0]) == len(shards[1]) == 4
+    with pytest.raises(DataError, match="fewer than one batch"):
+        T.EpochBatches(5, 3, seed=0, world=2)
+
+
+def test_ema_warm_up_follows_the_reference_formula():
+    model = torch.nn.Linear(1, 1, bias=False)
+    torch.nn.init.zeros_(model.weight)
+    ema = T.EMA(model, decay=0.9999)
+    expected = 0.0
+    for n in range(3):
+        with torch.no_grad():
+            model.weight.fill_(float(n + 1))
+        ema.update(model, n)
+        decay = min(0.9999, (1 + n) / (10 + n))  # 0.1, 2/11, 0.25
+        expected = decay * expected + (1 - decay) * (n + 1)
+        assert ema.model.weight.item() == pytest.approx(expected, rel=1e-6)
+    assert not ema.model.training and not ema.model.weight.requires_grad
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def test_losses_finite_and_decreasing_on_a_fixed_batch(small, tmp_path):
+    data = subset(small, 8)  # one batch: every step sees the same 8 windows
+    cfg = tiny_config(max_steps=30, checkpoint_every=30, lr=3e-3)
+    history = T.train(cfg, data, tmp_path, progress=False)
+    assert history["step"] == list(range(1, 31))
+    for name in T.active_terms(cfg) + ["total", "disc"]:
+        assert np.isfinite(history[name]).all(), name
+    # measured (first 5 vs last 5 steps): noise 0.85 -> 0.33, foot 0.69 -> 0.61, total 3.0 -> 1.7
+    for name, factor in [("noise", 0.7), ("root", 0.8), ("foot", 0.95), ("velocity", 0.5),
+                         ("acceleration", 0.5), ("total", 0.8)]:
+        first, last = np.mean(history[name][:5]), np.mean(history[name][-5:])
+        assert last < factor * first, (name, first, last)
+    assert (tmp_path / "config.json").exists() and (tmp_path / "history.csv").exists()
+
+
+def test_resume_equals_uninterrupted_run_bit_for_bit(small, tmp_path):
+    cfg = tiny_config(max_steps=6, checkpoint_every=3, timestep_sampling="antithetic")
+    T.train(cfg, small, tmp_path / "straight", progress=False)
+    T.train(dataclasses.replace(cfg, max_steps=3), small, tmp_path / "resumed", progress=False)
+    T.train(cfg, small, tmp_path / "resumed", resume=True, progress=False)
+    a = T.load_checkpoint(tmp_path / "straight")
+    b = T.load_checkpoint(tmp_path / "resumed")
+    assert a["step"] == b["step"] == 6
+    for key in ("model", "ema", "disc", "opt", "disc_opt"):
+        assert states_equal(a[key], b[key]), key
+    rows = T.read_history(tmp_path / "resumed")
+    assert rows["step"].tolist() == list(range(1, 7))  # resumed history continues, no duplicates
+
+
+def test_a_run_depends_on_its_seed_only(small, tmp_path):
+    cfg = tiny_config(max_steps=2)
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    T.train(cfg, small, tmp_path / "a", progress=False)
+    assert torch.equal(torch.get_rng_state(), before)  # the caller's RNG is left alone
+    torch.manual_seed(999)
+    T.train(cfg, small, tmp_path / "b", progress=False)
+    T.train(dataclasses.replace(cfg, seed=4), small, tmp_path / "c", progress=False)
+    a, b, c = (T.load_checkpoint(tmp_path / name)["model"] for name in "abc")
+    assert states_equal(a, b) and not states_equal(a, c)
+
+
+def test_crash_while_saving_keeps_the_previous_checkpoint(small, tmp_path, monkeypatch):
+    cfg = tiny_config(max_steps=3, checkpoint_every=3)
+    T.train(cfg, small, tmp_path, progress=False)
+    before = (tmp_path / "checkpoint.pt").read_bytes()
+
+    def dying_save(obj, f, *args, **kwargs):
+        f.write(b"half a checkpoint")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", dying_save)
+    with pytest.raises(OSError, match="disk full"):
+        T.train(dataclasses.replace(cfg, max_steps=6), small, tmp_path, resume=True, progress=False)
+    monkeypatch.undo()
+    assert (tmp_path / "checkpoint.pt").read_bytes() == before
+    assert T.load_checkpoint(tmp_path)["step"] == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt", "config.json", "history.csv"]
+
+
+def test_non_finite_loss_stops_with_step_and_term(small, tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real_foot = losses.foot_contact_loss
+
+    def foot_goes_nan(*args, **kwargs):
+        calls["n"] += 1
+        value = real_foot(*args, **kwargs)
+        return value * float("nan") if calls["n"] == 5 else value
+
+    monkeypatch.setattr(losses, "foot_contact_loss", foot_goes_nan)
+    with pytest.raises(T.TrainingError, match=r"step 5: non-finite loss term\(s\) foot=nan.*step 3"):
+        T.train(tiny_config(max_steps=8, checkpoint_every=3), small, tmp_path, progress=False)
+    assert T.load_checkpoint(tmp_path)["step"] == 3
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_alpha_bar_weighting_tames_the_physical_terms(small, tmp_path):
+    first = {w: T.train(tiny_config(max_steps=1, physical_weighting=w), small, tmp_path / w,
+                        progress=False) for w in T.PHYSICAL_WEIGHTINGS}
+    for term in ("velocity", "acceleration"):  # eps errors amplified by 1/sqrt(alpha_bar_t)
+        assert first["none"][term][0] > 20 * first["alpha_bar"][term][0], term
+    assert first["none"]["noise"] == first["alpha_bar"]["noise"]  # the same draws
+
+
+def test_switched_off_terms_are_absent_and_carry_no_gradient(small, tmp_path):
+    cfg = T.apply_switches(tiny_config(max_steps=3), no_root=True, no_physical=True, no_disc=True)
+    history = T.train(cfg, small, tmp_path, progress=False)
+    assert not {"root", "velocity", "acceleration", "adversarial", "disc"} & set(history)
+    assert {"noise", "foot", "total"} <= set(history)
+    state = T.load_checkpoint(tmp_path)
+    assert state["disc"] is None and state["disc_opt"] is None
+    torch.manual_seed(cfg.seed)
+    initial = Denoiser(dataclasses.replace(cfg.model, n_channels=104)).state_dict()
+    root_head = [k for k in initial if k.startswith("root_head")]
+    assert root_head and all(torch.equal(state["model"][k], initial[k]) for k in root_head)
+    assert not torch.equal(state["model"]["contact_head.0.weight"], initial["contact_head.0.weight"])
+
+
+@pytest.mark.parametrize("baseline", T.BASELINES)
+def test_baselines_train_and_diffuse_the_root(small, tmp_path, baseline):
+    cfg = T.apply_switches(tiny_config(max_steps=2), baseline=baseline)
+    history = T.train(cfg, small, tmp_path, progress=False)
+    assert set(T.active_terms(cfg)) <= set(history)
+    run = T.load_run(tmp_path)
+    assert run.config.model.n_channels == 104 + 4
+    x0 = torch.zeros(2, 108, 32)
+    assert run.features(x0).shape == (2, 32, 132)
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def test_load_run_round_trip_and_data_check(xia, small, tmp_path):
+    T.train(tiny_config(max_steps=3), small, tmp_path, progress=False)
+    run = T.load_run(tmp_path / "checkpoint.pt")
+    state = T.load_checkpoint(tmp_path)
+    assert run.step == 3 and not run.model.training
+    assert states_equal(run.model.state_dict(), state["ema"])  # sampling uses the EMA weights
+    assert run.diffusion.steps == 1000 and run.history["step"].tolist() == [1, 2, 3]
+    np.testing.assert_array_equal(run.normalizer.mean, small.normalizer.mean)
+    out = run.model(torch.zeros(2, 104, 32), torch.tensor([0, 999]), torch.tensor([0, 8]),
+                    torch.tensor([1, 6]))
+    assert set(out) == {"eps", "root", "contacts"}
+    assert run.features(out["eps"], out["root"], out["contacts"]).shape == (2, 32, 132)
+    T.check_data(run, small)
+    with pytest.raises(CheckpointError, match="hash"):
+        T.check_data(run, dataclasses.replace(small, data_hash="0" * 64))
+
+    slim = T.export_for_sampling(tmp_path, tmp_path / "pretrained")
+    assert slim.stat().st_size < 0.5 * (tmp_path / "checkpoint.pt").stat().st_size
+    light = T.load_run(slim.parent)
+    assert states_equal(light.model.state_dict(), run.model.state_dict()) and light.step == 3
+    assert light.history["step"].tolist() == [1, 2, 3]
+    with pytest.raises(CheckpointError, match="slim checkpoint"):
+        T.train(dataclasses.replace(light.config, max_steps=6), small, slim.parent, resume=True,
+                progress=False)
+
+
+def test_bad_checkpoints_and_folders(small, tmp_path):
+    with pytest.raises(CheckpointError, match="no checkpoint file"):
+        T.load_run(tmp_path / "nothing")
+    (tmp_path / "junk.pt").write_bytes(os.urandom(256))
+    with pytest.raises(CheckpointError, match="not a readable smlib checkpoint"):
+        T.load_run(tmp_path / "junk.pt")
+
+    cfg = tiny_config(max_steps=3)
+    T.train(cfg, small, tmp_path / "run", progress=False)
+    saved = (tmp_path / "run" / "checkpoint.pt").read_bytes()
+    with pytest.raises(CheckpointError, match="already holds a run"):
+        T.train(cfg, small, tmp_path / "run", progress=False)
+    with pytest.raises(CheckpointError, match=r"another config.*lr"):
+        T.train(dataclasses.replace(cfg, lr=1e-4, max_steps=6), small, tmp_path / "run",
+                resume=True, progress=False)
+    with pytest.raises(CheckpointError, match="other data"):
+        T.train(dataclasses.replace(cfg, max_steps=6), dataclasses.replace(small, data_hash="x"),
+                tmp_path / "run", resume=True, progress=False)
+    assert (tmp_path / "run" / "checkpoint.pt").read_bytes() == saved  # nothing overwritten
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    with pytest.raises(CheckpointError, match="not writable"):
+        T.train(cfg, small, blocker / "run", progress=False)
+    with pytest.raises(DataError, match="fewer than one batch"):
+        T.train(cfg, subset(small, 5), tmp_path / "few", progress=False)
+    assert not (tmp_path / "few" / "checkpoint.pt").exists()
+    w = small.train
+    ninth_style = WindowSet(w.windows, np.full_like(w.styles, 8), w.contents, w.clips)
+    with pytest.raises(DataError, match="style label 8 outside 0..7"):
+        T.train(cfg, dataclasses.replace(small, train=ninth_style), tmp_path / "odd", progress=False)
+    with pytest.raises(SmlibError, match="unknown training preset"):
+        T.TrainConfig.preset("tiny")
+
+
+# ----------------------------------------------------------------------------- CLI and DDP
+
+
+def test_cli_smoke(npz, tmp_path, capsys):
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps(tiny_config().to_dict()))
+    args = ["train", "--config", str(config), "--data", str(npz), "--out", str(tmp_path / "run"),
+            "--seed", "5", "--no-foot", "--quiet"]
+    assert cli.main([*args, "--max-steps", "2"]) == 0
+    assert "trained to step 2" in capsys.readouterr().out
+    run = T.load_run(tmp_path / "run")
+    assert run.step == 2 and run.config.seed == 5 and not run.config.losses.use_foot
+    assert "foot" not in run.history
+    assert cli.main([*args, "--max-steps", "3", "--resume"]) == 0
+    assert T.load_run(tmp_path / "run").step == 3
+    assert cli.main([*args, "--max-steps", "4"]) == 1  # exists, neither --resume nor --overwrite
+    assert "already holds a run" in capsys.readouterr().err
+    assert cli.main(["train", "--config", str(tmp_path / "missing.json"), "--out", str(tmp_path)]) == 1
+    assert "cannot read the config" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--preset", "laptop", "--out", str(tmp_path)])
+
+
+@pytest.mark.slow
+def test_ddp_two_ranks_end_identical(npz, tmp_path):
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps(tiny_config(batch_size=8, max_steps=3, checkpoint_every=3).to_dict()))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(T.__file__).parents[1])}
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+               "-m", "smlib", "train", "--config", str(config), "--data", str(npz),
+               "--out", str(tmp_path / "run"), "--quiet"]
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-3000:]
+    state = T.load_checkpoint(tmp_path / "run")
+    assert state["data_position"]["world_size"] == 2 and state["step"] == 3
+    digests = state["param_digests"]
+    assert len(digests) == 2 and digests[0] == digests[1]
+    model = Denoiser(ModelConfig.from_dict(state["config"]["model"]))
+    model.load_state_dict(state["model"])
+    assert T.parameter_digest(model) == digests[0]
