@@ -1,0 +1,148 @@
+"""The 132-channel features: golden files from the reference code, inverse, contacts, phase."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from smlib import skeleton
+from smlib.bvh import read_bvh, write_bvh
+from smlib.errors import DataError
+from smlib.features import (
+    facing_directions,
+    features_to_motion,
+    foot_contacts,
+    gait_phase,
+    motion_to_features,
+)
+from smlib.rotations import quat_rotate, yaw_quat
+
+with warnings.catch_warnings():  # bvhio imports PyGLM the old way
+    warnings.simplefilter("ignore", PendingDeprecationWarning)
+    import bvhio
+
+PUNCH_STYLES = ("angry", "childlike", "depressed", "neutral", "old", "proud", "sexy", "strutting")
+
+
+@pytest.fixture(scope="module")
+def golden(reference_dir: Path) -> dict[str, np.ndarray]:
+    with np.load(reference_dir / "reference_features_full.npz") as data:
+        return {key: data[key] for key in data.files}
+
+
+@pytest.fixture(scope="module")
+def computed(bvh_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """stem -> (features [T, 132], positions [T, 31, 3]) for all 56 files."""
+    return {p.stem: motion_to_features(read_bvh(p), return_positions=True) for p in sorted(bvh_dir.glob("*.bvh"))}
+
+
+def test_all_channels_of_all_56_files_match_the_reference(computed, golden) -> None:
+    assert len(computed) == 56
+    for stem, (features, positions) in computed.items():
+        expected = golden[stem]
+        assert features.shape == expected.shape == (len(expected), 132), stem
+        assert np.abs(features - expected).max() < 1e-5, stem  # signs included
+        assert np.abs(positions - golden[f"{stem}__positions"]).max() < 1e-5, stem
+
+
+def test_channel_layout(computed) -> None:
+    features, positions = computed["neutral_01_000"]
+    assert len(features) == int(np.ceil(327 / 4))
+    quats = features[:, :124].reshape(-1, 31, 4)
+    assert np.allclose(np.linalg.norm(quats, axis=-1), 1.0)
+    assert np.array_equal(features[:, 124:127], positions[:, 0])  # root global x, y, z
+    assert np.all(np.abs(features[:, 127]) <= np.pi)
+    assert set(np.unique(features[:, 128:])) <= {0.0, 1.0}
+    assert np.allclose(quats[:, list(skeleton.CONSTANT_JOINTS)], [1, 0, 0, 0])
+
+
+def test_punch_release_from_the_older_reference(bvh_dir: Path, reference_dir: Path) -> None:
+    """31 global-root quaternions + root xyz, every 4th frame, whole-clip mirror padding."""
+    test = np.load(reference_dir / "reference_features_punch.npz", allow_pickle=True)["test"].item()
+    assert len(test["motion"]) == len(PUNCH_STYLES)
+    for style, expected in zip(PUNCH_STYLES, test["motion"]):
+        motion = read_bvh(bvh_dir / f"{style}_18_000.bvh").downsample(4)
+        clip = np.concatenate([motion.rotations.reshape(motion.n_frames, -1), motion.root_positions], axis=1)
+        padded = _pad_whole_clip(clip)
+        assert padded.shape == expected.shape, style
+        assert np.abs(padded - expected).max() < 1e-8, style
+
+
+def _pad_whole_clip(clip: np.ndarray) -> np.ndarray:
+    """Mirror padding to ``max(4 * (T // 4) + 4, 12)`` frames, ceil left / floor right (numpy 'symmetric')."""
+    missing = max(4 * (len(clip) // 4) + 4, 12) - len(clip)
+    return np.pad(clip, (((missing + 1) // 2, missing // 2), (0, 0)), mode="symmetric")
+
+
+def test_gait_phase_matches_the_reference(computed, golden) -> None:
+    for stem, (features, _) in computed.items():
+        phase = gait_phase(features[:, 128:])
+        assert phase.shape == (len(features),)
+        assert np.abs(phase - golden[f"{stem}__phase"]).max() < 1e-9, stem
+
+
+def test_gait_phase_rules_on_hand_made_contacts() -> None:
+    contacts = np.zeros((40, 4))
+    contacts[[10, 11, 30, 31], 0] = 1  # left lands at 10 and 30
+    contacts[[20, 21], 2] = 1  # right lands at 20
+    phase = gait_phase(contacts)
+    assert phase[10] == 0.0 and phase[20] == pytest.approx(np.pi) and phase[30] == pytest.approx(0.0, abs=1e-12)
+    assert phase[15] == pytest.approx(np.pi / 2)
+    assert phase[0] == pytest.approx(np.pi)  # mean step 10 frames, extrapolated backwards
+    assert phase[39] == pytest.approx(np.pi * 9 / 11)  # after the last start: T - last + 1 = 11 > 10
+    assert np.all((phase >= 0) & (phase < 2 * np.pi))
+    assert np.array_equal(gait_phase(np.ones((5, 4))), np.zeros(5))  # no onsets, no phase
+
+
+def test_features_to_motion_inverts_the_features(bvh_dir: Path, computed) -> None:
+    for stem in ("angry_01_000", "old_16_000", "proud_22_000"):
+        features, positions = computed[stem]
+        rebuilt = features_to_motion(features)
+        assert rebuilt.frame_time == pytest.approx(1 / 30) and rebuilt.joint_names == list(skeleton.JOINT_NAMES)
+        assert np.abs(rebuilt.world_positions() - positions).max() < 1e-4, stem
+        original = read_bvh(bvh_dir / f"{stem}.bvh").downsample(4)
+        assert np.abs(rebuilt.world_positions() - original.world_positions()).max() < 1e-4, stem
+        assert np.abs(features_to_motion(features[:, :128]).rotations - rebuilt.rotations).max() == 0.0
+
+
+def test_rebuilt_clip_written_as_bvh_reads_the_same_in_bvhio(computed, tmp_path: Path) -> None:
+    features, positions = computed["sexy_13_000"]
+    write_bvh(tmp_path / "rebuilt.bvh", features_to_motion(features))
+    root = bvhio.readAsHierarchy(str(tmp_path / "rebuilt.bvh"))
+    joints = [joint for joint, _, _ in root.layout()]
+    theirs = []
+    for frame in range(len(features)):
+        root.loadPose(frame)
+        theirs.append([list(joint.PositionWorld) for joint in joints])
+    assert np.abs(np.asarray(theirs) - positions).max() < 1e-3
+
+
+def test_contacts_and_facing_on_a_synthetic_walk() -> None:
+    # A rigid T-pose gliding along +X at 0.3 units/frame, turned to face +X.
+    n = 30
+    rest = skeleton.cmu_motion(np.tile([1.0, 0, 0, 0], (1, 31, 1)), np.zeros((1, 3))).world_positions()[0]
+    turn = np.array([np.cos(np.pi / 4), 0, np.sin(np.pi / 4), 0])  # +90 deg about Y: +Z -> +X
+    positions = quat_rotate(turn, rest)[None] + np.arange(n)[:, None, None] * np.array([0.3, 0, 0])
+    positions[15:, list(skeleton.FOOT_JOINTS[:2]), 0] = positions[15, list(skeleton.FOOT_JOINTS[:2]), 0]  # left foot plants
+    contacts = foot_contacts(positions)
+    assert contacts.shape == (n, 4)
+    assert np.array_equal(contacts[:, 2], np.zeros(n))  # 0.09 squared units per frame > 0.05
+    assert np.array_equal(contacts[:, 0], (np.arange(n) > 15).astype(float))
+    facing = facing_directions(positions)
+    assert np.allclose(np.linalg.norm(facing, axis=-1), 1.0) and np.all(facing[:, 1] == 0)
+    assert np.allclose(facing, [1.0, 0.0, 0.0], atol=0.01)  # the CMU rest pose is not quite symmetric
+    features = motion_to_features(skeleton.cmu_motion(np.tile([1.0, 0, 0, 0], (8, 31, 1)), np.zeros((8, 3))), downsample=1)
+    assert np.allclose(features[:, 127], 0.0, atol=0.01) and np.array_equal(features[:, 128:], np.ones((8, 4)))
+    assert np.allclose(features[:, :4], yaw_quat(-features[:, 127]))  # root turned by q_face alone
+
+
+def test_bad_inputs() -> None:
+    motion = skeleton.cmu_motion(np.tile([1.0, 0, 0, 0], (4, 31, 1)), np.zeros((4, 3)))
+    motion.joint_names[3] = "Knee"
+    with pytest.raises(DataError, match="31-joint CMU skeleton"):
+        motion_to_features(motion)
+    with pytest.raises(DataError, match=r"expected \[T, 128\] or \[T, 132\]"):
+        features_to_motion(np.zeros((10, 127)))
