@@ -28,7 +28,7 @@ from typing import Any, Iterator, NamedTuple, Sequence, TypeVar
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from smlib import config
 from smlib.download import REST_FILE, is_clip_file

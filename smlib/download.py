@@ -25,7 +25,7 @@ import zipfile
 from importlib import resources
 from pathlib import Path, PurePosixPath
 
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from smlib.errors import DataError
 
