@@ -1,0 +1,291 @@
+"""Post-processing of generated motion: sign continuity, smoothing, foot-skate clean-up, export.
+
+Paper section 4.1 applies "a Gaussian filter and inverse kinematics" to generated clips. Here:
+
+- ``fix_quaternion_signs``: ``q`` and ``-q`` are the same rotation; flipping signs so that each
+  quaternion stays in the hemisphere of the previous frame makes a clip safe to filter.
+- ``smooth_features``: a Gaussian filter along time on the 132 feature channels.
+- ``remove_foot_skating``: feet that the contact channels say are planted are pinned in place
+  and the legs are re-posed by inverse kinematics (IK) so the ankles and toes reach the pins;
+  the rest of the body is untouched. Unlike the reference (bug B11) the contacts are thresholded
+  at 0.5, and feet are pinned at the height where they actually stand, not forced to y = 0.
+- ``foot_skating``: the metric, mean horizontal foot speed while in contact.
+- ``export_bvh``: features -> BVH on the CMU skeleton at 30 fps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from scipy.ndimage import gaussian_filter1d
+
+from smlib.bvh import Motion, write_bvh
+from smlib.errors import SmlibError
+from smlib.features import CONTACT_CHANNELS, POSITION_CHANNELS, ROTATION_CHANNELS, YAW_CHANNEL, features_to_motion
+from smlib.kinematics import forward_kinematics
+from smlib.rotations import quat_mul, quat_normalize, quat_to_matrix
+from smlib.skeleton import FOOT_JOINTS
+
+#: The two leg chains of the CMU skeleton (upper leg, lower leg, foot, toe), left then right.
+#: IK rotates the first three joints of each; the last two are the contact joints (FOOT_JOINTS).
+LEGS = ((2, 3, 4, 5), (7, 8, 9, 10))
+
+
+def _numpy(x: Any) -> np.ndarray:
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+# ------------------------------------------------------------------- sign continuity, smoothing
+def fix_quaternion_signs(q: Any) -> Any:
+    """Flip quaternions ``[..., T, J, 4]`` so each has a non-negative dot product with the previous frame.
+
+    Vectorised: a flip is needed where consecutive frames disagree, and the sign of frame t is
+    the cumulative product of those flips. The first frame keeps its sign. numpy or torch.
+    """
+    if q.shape[-1] != 4 or q.ndim < 3:
+        raise SmlibError(f"fix_quaternion_signs expects quaternions [..., T, J, 4], got shape {tuple(q.shape)}")
+    if isinstance(q, torch.Tensor):
+        flips = torch.where((q[..., 1:, :, :] * q[..., :-1, :, :]).sum(-1) < 0, -1.0, 1.0).to(q.dtype)
+        signs = torch.cat([torch.ones_like(flips[..., :1, :]), torch.cumprod(flips, dim=-2)], dim=-2)
+        return q * signs[..., None]
+    q = np.asarray(q, dtype=np.float64)
+    flips = np.where((q[..., 1:, :, :] * q[..., :-1, :, :]).sum(-1) < 0, -1.0, 1.0)
+    signs = np.concatenate([np.ones_like(flips[..., :1, :]), np.cumprod(flips, axis=-2)], axis=-2)
+    return q * signs[..., None]
+
+
+def _check_features(features: np.ndarray, name: str = "features") -> np.ndarray:
+    features = np.asarray(features, dtype=np.float64)
+    if features.ndim < 2 or features.shape[-1] not in (128, 132):
+        raise SmlibError(f"{name} must be [..., T, 128|132] feature frames, got shape {features.shape}")
+    return features
+
+
+def smooth_features(features: Any, sigma: float = 1.0, *, contacts: bool = False) -> np.ndarray:
+    """Gaussian-filter feature clips ``[..., T, 128|132]`` along time (sigma in frames).
+
+    Quaternions are made sign-continuous first and renormalised after; the yaw is unwrapped
+    before filtering and wrapped back to (-pi, pi]. Contacts stay as they are unless
+    ``contacts=True`` (then they are filtered and re-thresholded at 0.5). ``sigma <= 0`` copies.
+    """
+    features = _check_features(_numpy(features)).copy()
+    if sigma is None or sigma <= 0:
+        return features
+    time = features.ndim - 2
+    quats = features[..., ROTATION_CHANNELS].reshape(*features.shape[:-1], -1, 4)
+    quats = fix_quaternion_signs(quats)
+    quats = quat_normalize(gaussian_filter1d(quats, sigma, axis=time, mode="nearest"))
+    features[..., ROTATION_CHANNELS] = quats.reshape(*features.shape[:-1], -1)
+    features[..., POSITION_CHANNELS] = gaussian_filter1d(features[..., POSITION_CHANNELS], sigma, axis=time, mode="nearest")
+    yaw = gaussian_filter1d(np.unwrap(features[..., YAW_CHANNEL], axis=-1), sigma, axis=-1, mode="nearest")
+    features[..., YAW_CHANNEL] = np.pi - np.mod(np.pi - yaw, 2 * np.pi)
+    if contacts and features.shape[-1] == 132:
+        smoothed = gaussian_filter1d(features[..., CONTACT_CHANNELS], sigma, axis=time, mode="nearest")
+        features[..., CONTACT_CHANNELS] = (smoothed >= 0.5).astype(np.float64)
+    return features
+
+
+# --------------------------------------------------------------------------------- the metric
+def foot_skating(positions: Any, contacts: Any, fps: float = 30.0, foot_joints: Sequence[int] = FOOT_JOINTS) -> float:
+    """Mean horizontal foot speed while in contact (BVH units per second); lower is better.
+
+    A step from frame t-1 to t counts when the foot is in contact at both frames
+    (``contacts >= 0.5``). Accepts ``positions [..., T, J, 3]`` with ``contacts [..., T, 4]``;
+    a clip with no contact steps scores 0.
+    """
+    positions, contacts = np.asarray(_numpy(positions), np.float64), _numpy(contacts) >= 0.5
+    if positions.shape[-1] != 3 or contacts.shape[-1] != len(foot_joints) or positions.shape[:-2] != contacts.shape[:-1]:
+        raise SmlibError(
+            f"foot_skating needs positions [..., T, J, 3] and contacts [..., T, {len(foot_joints)}] with the "
+            f"same T; got {positions.shape} and {contacts.shape}"
+        )
+    feet = positions[..., list(foot_joints), :][..., [0, 2]]   # [..., T, 4, 2] ground plane
+    speed = np.linalg.norm(np.diff(feet, axis=-3), axis=-1) * fps  # [..., T-1, 4]
+    planted = contacts[..., 1:, :] & contacts[..., :-1, :]
+    return float(speed[planted].mean()) if planted.any() else 0.0
+
+
+# ---------------------------------------------------------------------- foot-contact targets
+def _smoothstep(u: np.ndarray) -> np.ndarray:
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+def _run_ids(contact: np.ndarray) -> np.ndarray:
+    """Per frame ``[T]``, the index of its contact run (0, 1, ...) or -1 outside contact."""
+    starts = contact & ~np.concatenate([[False], contact[:-1]])
+    return np.where(contact, np.cumsum(starts) - 1, -1)
+
+
+def contact_targets(positions: np.ndarray, contacts: np.ndarray, blend: int = 5) -> np.ndarray:
+    """Where each foot joint should be: ``targets [T, K, 3]`` for ``positions [T, K, 3]``, ``contacts [T, K]``.
+
+    Each run of contact frames is pinned to its mean ground position (x, z). Its height is the
+    joint's median height over all its contact frames in the clip: the floor that joint stands
+    on (an ankle stays ankle-high). Non-contact frames within ``blend`` frames of a run ease in
+    and out: they are moved by the pin's correction faded with a smoothstep, and between two
+    nearby runs the corrections are cross-faded, so the target path has no jumps. Frames far
+    from any contact keep their position.
+    """
+    T, K, _ = positions.shape
+    targets = positions.copy()
+    frames = np.arange(T)
+    for k in range(K):
+        on = contacts[:, k]
+        if not on.any():
+            continue
+        runs = _run_ids(on)
+        n_runs = runs.max() + 1
+        counts = np.bincount(runs[on], minlength=n_runs)[:, None]
+        means = np.stack([np.bincount(runs[on], positions[on, k, c], n_runs) for c in range(3)], -1) / counts
+        means[:, 1] = np.median(positions[on, k, 1])
+        correction = np.zeros((T, 3))
+        correction[on] = means[runs[on]] - positions[on, k]
+        # Nearest contact frame before / after each frame (-1 / T when there is none).
+        before = np.maximum.accumulate(np.where(on, frames, -1))
+        after = np.minimum.accumulate(np.where(on, frames, T)[::-1])[::-1]
+        gap = ~on
+        has_before, has_after = before >= 0, after < T
+        fade_before = np.where(has_before, 1 - _smoothstep((frames - before) / (blend + 1)), 0.0)
+        fade_after = np.where(has_after, 1 - _smoothstep((after - frames) / (blend + 1)), 0.0)
+        cross = np.where(has_before & has_after, _smoothstep((frames - before) / np.maximum(after - before, 1)),
+                         np.where(has_after, 1.0, 0.0))
+        c_before = correction[np.clip(before, 0, T - 1)]
+        c_after = correction[np.clip(after, 0, T - 1)]
+        eased = ((1 - cross) * fade_before)[:, None] * c_before + (cross * fade_after)[:, None] * c_after
+        correction[gap] = eased[gap]
+        targets[:, k] += correction
+    return targets
+
+
+# ----------------------------------------------------------------------------------------- IK
+def _rotvec_to_quat(v: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``[..., 4]`` of rotation vectors ``[..., 3]`` (axis * angle in radians)."""
+    angle = np.linalg.norm(v, axis=-1, keepdims=True)
+    scale = np.where(angle > 1e-12, np.sin(angle / 2) / np.maximum(angle, 1e-12), 0.5)
+    return np.concatenate([np.cos(angle / 2), scale * v], axis=-1)
+
+
+def solve_leg_ik(
+    motion: Motion,
+    targets: np.ndarray,
+    legs: Sequence[Sequence[int]] = LEGS,
+    iterations: int = 10,
+    damping: float = 1.0,
+) -> np.ndarray:
+    """Local rotations ``[T, J, 4]`` with only the leg joints changed so the feet reach ``targets [T, 4, 3]``.
+
+    Each leg is a chain hanging from a fixed hip: upper leg, lower leg, foot, toe (``legs``;
+    CMU ``(2, 3, 4, 5)`` and ``(7, 8, 9, 10)``); its foot and toe are the effectors (targets in
+    contact-channel order). Damped least squares (Levenberg-Marquardt IK), for every frame and
+    both legs at once: the Jacobian of an effector ``p`` for a small turn of joint ``j`` about
+    world axis ``a`` is ``a x (p - p_j)`` (the lever arm), with the axes the three local axes of
+    the hip, knee and ankle. Each iteration solves ``dtheta = J^T (J J^T + damping^2 I)^-1 e``
+    for the error ``e`` and turns the joints by ``dtheta`` in their local frames. Frames whose
+    targets are already met get ``dtheta = 0``, so they keep their pose exactly.
+    """
+    legs = np.asarray(legs)  # [2, 4]
+    T = motion.n_frames
+    world, global_rot = motion.world_positions(return_rotations=True)
+    base_rot = np.moveaxis(global_rot[:, motion.parents[legs[:, 0]]], 0, 1)  # [2, T, 4] above the hips
+    base_pos = np.moveaxis(world[:, legs[:, 0]], 0, 1)  # [2, T, 3] the hips (fixed)
+    offsets = motion.local_offsets()  # [J, 3], or [T, J, 3] when joints carry translations
+    offsets = offsets[legs][:, None] if offsets.ndim == 2 else np.moveaxis(offsets[:, legs], 0, 1)
+    offsets = np.broadcast_to(offsets, (2, T, legs.shape[1], 3))
+    local = np.moveaxis(motion.rotations[:, legs], 0, 1).copy()  # [2, T, 4, 4]
+    target = np.moveaxis(targets.reshape(T, 2, 2, 3), 0, 1)  # [2, T, 2, 3] foot, toe
+    chain_parents = list(range(-1, legs.shape[1] - 1))
+    moving = 3  # hip, knee, ankle turn; the toe joint moves nothing that is tracked
+    for _ in range(iterations):
+        chain = np.concatenate([quat_mul(base_rot, local[:, :, 0])[:, :, None], local[:, :, 1:]], axis=2)
+        positions, rotations = forward_kinematics(chain, base_pos, offsets, chain_parents, return_rotations=True)
+        error = (target - positions[:, :, 2:]).reshape(2, T, 6)
+        if np.abs(error).max() < 1e-6:
+            break
+        axes = quat_to_matrix(rotations[:, :, :moving])  # [2, T, 3 joints, 3, 3]: columns = local axes
+        axes = np.swapaxes(axes, -1, -2)  # [..., axis i, xyz]
+        lever = positions[:, :, None, 2:, :] - positions[:, :, :moving, None, :]  # [2, T, joint, effector, 3]
+        columns = np.cross(axes[:, :, :, None, :, :], lever[:, :, :, :, None, :])  # [2, T, joint, effector, axis, 3]
+        # rows: (effector, xyz), columns: (joint, axis)
+        jacobian = columns.transpose(0, 1, 3, 5, 2, 4).reshape(2, T, 6, 3 * moving)
+        jjt = jacobian @ np.swapaxes(jacobian, -1, -2) + damping**2 * np.eye(6)
+        step = (np.swapaxes(jacobian, -1, -2) @ np.linalg.solve(jjt, error[..., None]))[..., 0]
+        turn = _rotvec_to_quat(step.reshape(2, T, moving, 3))
+        local[:, :, :moving] = quat_normalize(quat_mul(local[:, :, :moving], turn))
+    rotations_out = motion.rotations.copy()
+    rotations_out[:, legs] = np.moveaxis(local, 0, 1)
+    return rotations_out
+
+
+def _as_motion_and_contacts(clip: Any, contacts: Any | None) -> tuple[Motion, np.ndarray]:
+    if isinstance(clip, Motion):
+        motion = clip
+        if contacts is None:
+            raise SmlibError("remove_foot_skating(Motion) needs `contacts` [T, 4] (e.g. from the contact head)")
+    else:
+        features = _check_features(_numpy(clip), "remove_foot_skating input")
+        if features.ndim != 2:
+            raise SmlibError(f"remove_foot_skating takes one clip [T, 128|132], got shape {features.shape}")
+        if contacts is None:
+            if features.shape[1] != 132:
+                raise SmlibError("features [T, 128] carry no contact channels: pass `contacts` [T, 4]")
+            contacts = features[:, CONTACT_CHANNELS]
+        motion = features_to_motion(features)
+    contacts = _numpy(contacts)
+    if contacts.shape != (motion.n_frames, len(FOOT_JOINTS)):
+        raise SmlibError(f"contacts must be [T={motion.n_frames}, {len(FOOT_JOINTS)}], got shape {contacts.shape}")
+    return motion, contacts >= 0.5
+
+
+def remove_foot_skating(
+    clip: Motion | Any,
+    contacts: Any | None = None,
+    *,
+    blend: int = 5,
+    iterations: int = 10,
+    damping: float = 1.0,
+    legs: Sequence[Sequence[int]] = LEGS,
+) -> Motion:
+    """Pin planted feet and re-pose the legs by IK; every other joint keeps its motion exactly.
+
+    Args:
+        clip: a ``Motion`` or raw features ``[T, 128|132]`` (decoded with ``features_to_motion``).
+        contacts: ``[T, 4]`` contact probabilities or 0/1 for (L ankle, L toe, R ankle, R toe),
+            thresholded at 0.5; defaults to the features' channels 128-131.
+        blend: frames over which a foot eases into and out of its pin.
+        iterations, damping: of the damped-least-squares IK solve (``solve_leg_ik``).
+
+    Returns:
+        A new ``Motion`` (same skeleton, frame rate and root path) with corrected leg rotations.
+    """
+    motion, planted = _as_motion_and_contacts(clip, contacts)
+    positions = motion.world_positions()
+    feet = [joint for leg in legs for joint in leg[-2:]]
+    targets = contact_targets(positions[:, feet], planted, blend)
+    rotations = solve_leg_ik(motion, targets, legs, iterations, damping)
+    return replace(motion, rotations=fix_quaternion_signs(rotations))
+
+
+# ------------------------------------------------------------------------------------- export
+def export_bvh(clip: Any, path: str | Path, *, cleanup: bool = False, contacts: Any | None = None,
+               order: str = "zyx") -> Path:
+    """Write a clip (features ``[T, 128|132]`` or a ``Motion``) as a BVH file; returns the path.
+
+    Features are decoded onto the CMU skeleton at 30 fps (``features_to_motion``). With
+    ``cleanup=True`` the foot skating is removed first (contacts from the features' channels,
+    or ``contacts [T, 4]``).
+    """
+    if cleanup:
+        motion = remove_foot_skating(clip, contacts)
+    elif isinstance(clip, Motion):
+        motion = clip
+    else:
+        motion = features_to_motion(_check_features(_numpy(clip)))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_bvh(path, motion, order=order)
+    return path

@@ -1,0 +1,107 @@
+import gc
+import warnings
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from PIL import Image  # noqa: E402
+
+from smlib.bvh import read_bvh  # noqa: E402
+from smlib.errors import SmlibError  # noqa: E402
+from smlib.features import features_to_motion, motion_to_features  # noqa: E402
+from smlib.plotting import (  # noqa: E402
+    animate,
+    animate_grid,
+    clip_positions,
+    filmstrip,
+    frame_count,
+    plot_pose,
+    save_gif,
+    to_jshtml,
+)
+from smlib.skeleton import PARENTS  # noqa: E402
+
+
+def frames_of(build) -> int:
+    """Frame count of an animation built only to be counted (never drawn: silence matplotlib's warning)."""
+    anim = build()
+    n = frame_count(anim)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        del anim
+        gc.collect()
+    return n
+
+
+@pytest.fixture(scope="module")
+def clip(bvh_dir):
+    return motion_to_features(read_bvh(bvh_dir / "neutral_01_000.bvh"))[:12]
+
+
+def test_every_clip_form_gives_the_same_positions(clip):
+    from_features, parents = clip_positions(clip)
+    from_motion, _ = clip_positions(features_to_motion(clip))
+    from_positions, _ = clip_positions(from_motion)
+    assert from_features.shape == (12, 31, 3) and np.array_equal(parents, PARENTS)
+    assert np.allclose(from_features, from_motion) and np.allclose(from_positions, from_motion)
+    assert np.allclose(clip_positions(clip[:, :128])[0], from_motion)
+    with pytest.raises(SmlibError, match="parents"):
+        clip_positions(np.zeros((5, 7, 3)))
+    with pytest.raises(SmlibError, match=r"\[T, 132\|128\]"):
+        clip_positions(np.zeros((5, 17)))
+
+
+def test_plot_pose_draws_every_bone_with_world_y_up(clip):
+    positions, parents = clip_positions(clip)
+    fig = plt.figure()
+    ax = fig.add_subplot(projection="3d")
+    lines = plot_pose(ax, positions[0], parents, contacts=np.array([1, 1, 0, 0]))
+    assert len(lines) == 3  # left bones, right and centre bones, planted-foot dots
+    left, right = (np.stack(line.get_data_3d(), -1) for line in lines[:2])
+    assert np.isnan(left[:, 0]).sum() == 12 and np.isnan(right[:, 0]).sum() == 18  # 30 bones, one break each
+    head = positions[0, 16]
+    assert np.isclose(right, [head[0], -head[2], head[1]]).all(-1).any()  # matplotlib z is world y (up)
+    dots = np.stack(lines[2].get_data_3d(), -1)
+    assert np.allclose(dots[:, 2], positions[0, [4, 5], 1])  # the two left (planted) foot joints
+    ax = fig.add_subplot(projection="3d")
+    lines = plot_pose(ax, positions[5], parents, floor=True, root_path=positions[:, 0])
+    assert len(lines) == 2 and len(ax.collections) == 1  # bones; the floor
+    path = np.stack(ax.lines[0].get_data_3d(), -1)  # drawn before the bones
+    assert len(path) == 12 and np.allclose(path[:, 2], positions[5, :, 1].min())  # dashed root track on the floor
+    assert ax.get_zlim()[0] == pytest.approx(positions[5, :, 1].min())
+    plt.close(fig)
+
+
+def test_animate_has_one_frame_per_clip_frame_and_grid_uses_the_longest(clip):
+    assert frames_of(lambda: animate(clip, title="neutral walk")) == 12
+    assert frames_of(lambda: animate(clip, stride=3)) == 4
+
+    def grid():
+        anim = animate_grid([clip, clip[:5], clip_positions(clip)[0][:8]], ["a", "b", "c"], ncols=2)
+        assert len(anim._fig.axes) == 3
+        anim._func(11)  # shorter clips hold their last pose instead of failing
+        return anim
+
+    assert frames_of(grid) == 12
+    with pytest.raises(SmlibError, match="titles"):
+        animate_grid([clip, clip], ["only one"])
+
+
+def test_gif_is_written_with_every_frame(clip, tmp_path):
+    path = save_gif(animate(clip[:6], size=1.5, dpi=40), tmp_path / "walk.gif")
+    with Image.open(path) as image:
+        assert image.format == "GIF" and image.n_frames == 6
+
+
+def test_jshtml_and_filmstrip(clip):
+    html = to_jshtml(animate(clip[:3], size=1.5, dpi=40))
+    assert "<script" in getattr(html, "data", html)
+    fig = filmstrip(clip, n_frames=4)
+    assert len(fig.axes) == 1 and len(fig.axes[0].lines) == 4 + 1  # 4 one-colour poses + the root path
+    fig_row = filmstrip(clip, n_frames=3, overlay=False)
+    assert len(fig_row.axes) == 3
+    plt.close("all")
