@@ -116,8 +116,11 @@ class TrainConfig:
         if name not in PRESETS:
             raise SmlibError(f"unknown training preset {name!r}; valid presets: {', '.join(PRESETS)}")
         if name == "cpu":
-            cfg = cls(model=ModelConfig.preset("cpu"), batch_size=64,
-                      max_steps=budget(20_000, 20), checkpoint_every=budget(1000, 10))
+            # x0 prediction: measured better than eps after 500 steps on the 56-file data
+            # (content FID 10.7 vs 24.7, style accuracy 0.30 vs 0.20); 7500 steps = 480k clips,
+            # about 18 minutes at 450 clips/s on 2 cores.
+            cfg = cls(model=ModelConfig.preset("cpu", prediction="x0"), batch_size=64,
+                      max_steps=budget(7_500, 20), checkpoint_every=budget(500, 10))
         else:
             cfg = cls(model=ModelConfig.preset("gpu"), batch_size=128,
                       max_steps=budget(200_000, 20), checkpoint_every=budget(5000, 10))
