@@ -162,14 +162,16 @@ def kernel_inception_distance(feat_a: Any, feat_b: Any, degree: int = 3, coef0: 
 
 
 def bootstrap_ci(metric: Callable[[np.ndarray, np.ndarray], float], feat_a: Any, feat_b: Any,
-                 n_boot: int = 200, level: float = 0.95, seed: int = 0) -> tuple[float, float]:
+                 n_boot: int = 200, level: float = 0.95, seed: int = 0,
+                 floor: float | None = None) -> tuple[float, float]:
     """Bootstrap ``level`` interval of ``metric(feat_a, feat_b)``, resampling both sets.
 
     Resampling with replacement duplicates points, which by itself inflates FID (fewer distinct
     samples); the replicates are therefore re-centred on the point estimate (bootstrap bias
     correction) before taking percentiles, so the interval describes the sampling spread.
     Overlapping windows cut from one clip are not independent samples, so on motion windows the
-    interval is on the optimistic (narrow) side.
+    interval is on the optimistic (narrow) side. ``floor`` bounds the interval below for
+    metrics that cannot go lower (FID >= 0), since the re-centring can shift replicates past it.
     """
     a, b = _check_pair(feat_a, feat_b)
     rng = np.random.default_rng(seed)
@@ -179,6 +181,8 @@ def bootstrap_ci(metric: Callable[[np.ndarray, np.ndarray], float], feat_a: Any,
     replicates = replicates - (replicates.mean() - point)
     tail = 100.0 * (1.0 - level) / 2.0
     low, high = np.percentile(replicates, [tail, 100.0 - tail])
+    if floor is not None:
+        low, high = max(low, floor), max(high, floor)
     return float(low), float(high)
 
 
@@ -573,7 +577,7 @@ def _scores(prefix: str, generated: np.ndarray, heldout: np.ndarray, train: np.n
     value = fid(generated, heldout)
     return {
         f"{prefix}fid": value,
-        f"{prefix}fid_ci95": bootstrap_ci(fid, generated, heldout, n_boot, seed=seed),
+        f"{prefix}fid_ci95": bootstrap_ci(fid, generated, heldout, n_boot, seed=seed, floor=0.0),
         f"{prefix}fid_real_floor": floor,
         f"{prefix}fid_real_floor_std": floor_std,
         f"{prefix}fid_real_floor_n": n,

@@ -182,7 +182,7 @@ def apply_switches(cfg: TrainConfig, *, no_foot: bool = False, no_root: bool = F
         switches.update(losses.ABLATIONS[baseline])
         model = dataclasses.replace(model, multitask=False)
         if baseline == "findlay":
-            model = dataclasses.replace(model, attention_levels=())
+            model = dataclasses.replace(model, attention_levels=(), mid_attention=False)
     off = {"use_foot": no_foot, "use_root": no_root, "use_physical": no_physical,
            "use_discriminator": no_disc}
     switches.update({name: False for name, is_off in off.items() if is_off})

@@ -293,3 +293,14 @@ def test_cli_writes_metrics_and_trains_missing_classifiers(tiny_run: Path, xia: 
 def test_cli_reports_a_missing_checkpoint(tmp_path: Path, capsys):
     assert main(["evaluate", "--checkpoint", str(tmp_path / "nothing"), "--out", str(tmp_path / "m.json")]) == 2
     assert "nothing" in capsys.readouterr().err and not (tmp_path / "m.json").exists()
+
+
+def test_bootstrap_interval_respects_a_floor():
+    from smlib.evaluate import bootstrap_ci, fid
+
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(20, 4)), rng.normal(size=(20, 4))
+    free = bootstrap_ci(fid, a, b, n_boot=50, seed=0)
+    floored = bootstrap_ci(fid, a, b, n_boot=50, seed=0, floor=0.0)
+    assert floored[0] >= 0.0 and floored[1] == max(free[1], 0.0)
+    assert floored[0] == max(free[0], 0.0)
