@@ -411,13 +411,13 @@ class Diffusion:
             alpha_bar_next = self._alpha_bar[grid[i + 1]] if i + 1 < len(grid) else 1.0  # 1 = clean
             t_batch = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
             prediction, heads = split_output(model(x, t_batch, **cond), kind, x)
-            x0_hat, eps_hat = to_x0_eps(kind, prediction, x, a, b)
+            x0_hat = prediction if kind == "x0" else to_x0_eps(kind, prediction, x, a, b)[0]
             if clip_x0 is not None:
                 x0_hat = clamp_x0(x0_hat, clip_x0)
-                eps_hat = from_x0("eps", x0_hat, x, a, b)
             sigma = eta * math.sqrt((1 - alpha_bar_next) / (1 - alpha_bar) * (1 - alpha_bar / alpha_bar_next))
             eps_weight = math.sqrt(max(1 - alpha_bar_next - sigma**2, 0.0))
-            x_next = lincomb(math.sqrt(alpha_bar_next), x0_hat, eps_weight, eps_hat)
+            # sqrt(abar') x0 + w eps with eps = (x_t - a x0) / b, folded into one combination of x0 and x_t
+            x_next = lincomb(math.sqrt(alpha_bar_next) - eps_weight * a / b, x0_hat, eps_weight / b, x)
             x = x_next.add_(self._noise_like(x, generator), alpha=sigma) if sigma > 0 else x_next
             if callback is not None:
                 callback(t, x, x0_hat)

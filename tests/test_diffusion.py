@@ -158,7 +158,7 @@ def test_one_ddpm_step_is_eq3(diffusion):
     for variance in ("beta", "posterior"):
         after = {}  # x after the step at t, i.e. the input of the step at t - 1
         model = FixedEps(eps)
-        result = diffusion.ddpm_sample(model, x_T=x_T, generator=seeded(10), variance=variance,
+        result = diffusion.ddpm_sample(model, x_T=x_T, generator=seeded(10), variance=variance, clip_x0=None,
                                        callback=lambda t, x, x0: after.update({t: x}))
         draws = seeded(10)  # one draw per step t = 999, 998, ..., 1
         noise = {t: torch.randn(x_T.shape, generator=draws, dtype=F64) for t in range(999, 0, -1)}
@@ -178,7 +178,7 @@ def test_one_ddim_step_is_song_et_al(diffusion, eta):
     g = seeded(11)
     x_T, eps = torch.randn(4, 7, generator=g, dtype=F64), torch.randn(4, 7, generator=g, dtype=F64)
     steps = []
-    diffusion.ddim_sample(FixedEps(eps), x_T=x_T, timesteps=[700, 300], eta=eta, generator=seeded(12),
+    diffusion.ddim_sample(FixedEps(eps), x_T=x_T, timesteps=[700, 300], eta=eta, generator=seeded(12), clip_x0=None,
                           callback=lambda t, x, x0: steps.append(x))
     ab, ab_next = diffusion.alphas_cumprod[700], diffusion.alphas_cumprod[300]
     x0_hat = (x_T - (1 - ab).sqrt() * eps) / ab.sqrt()
@@ -196,7 +196,7 @@ def test_ddim_feeds_the_current_x_t_to_the_model(diffusion):
         return torch.zeros_like(x_t)
 
     x_T = torch.randn(2, 3, generator=seeded(13), dtype=F64)
-    result = diffusion.ddim_sample(model, x_T=x_T, steps=5)
+    result = diffusion.ddim_sample(model, x_T=x_T, steps=5, clip_x0=None)
     assert len(seen) == 5 and torch.equal(seen[0], x_T)
     assert all(not torch.allclose(a, b) for a, b in zip(seen, seen[1:]))  # not the initial noise (B4)
     torch.testing.assert_close(result.x0, x_T / diffusion.alphas_cumprod[999].sqrt())  # eps = 0 => x0 = x_T / a

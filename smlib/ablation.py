@@ -1,0 +1,597 @@
+"""The paper's comparison (Table 2) and ablation (Table 3) as one reproducible study.
+
+Every variant is trained on the same data, for the same number of steps, from the same seeds,
+and judged by ONE pair of classifiers trained once on the training windows, so the numbers
+differ only because the models do:
+
+- ``full``: the multi-task model with every loss of Eq. 12;
+- ``no_foot`` / ``no_root`` / ``no_physical`` / ``no_disc``: one term (or the discriminator) off;
+- ``ddpm``: plain DDPM (Ho et al. 2020), the same U-Net without heads, noise loss only;
+- ``findlay``: Findlay et al. (2022), a simpler network without heads, noise + adversarial loss.
+
+Absolute FIDs depend on the feature classifier and the sample count, so they cannot be compared
+with the paper's; what can is the ORDER of the variants and their FID RATIO to the full model.
+Each run's FID comes with a bootstrap 95% interval and each ratio with a paired bootstrap
+interval (the same resampled real set for numerator and denominator).
+
+Layout under ``out_dir``::
+
+    classifiers.pt                      shared by every variant
+    runs/<variant>-s<seed>/             checkpoint.pt, history.csv, metrics.json, features.npz
+    results/ablation_<preset>.csv       one row per (variant, seed)
+    results/ablation_<preset>_summary.csv   one row per variant, over seeds
+    results/ablation_<preset>.png       FIDs with intervals, and ratios next to the paper's
+
+``python -m smlib ablate --preset cpu --out ablation/`` runs it; finished runs are skipped and
+interrupted ones resume, so the command can simply be started again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from matplotlib.figure import Figure
+from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+
+from smlib.config import data_dir, fast_mode
+from smlib.data import PreparedData, load_dataset
+from smlib.errors import CheckpointError, SmlibError
+from smlib.evaluate import Classifiers, evaluate_model, fid, load_classifiers, train_classifiers
+from smlib.train import RESUMABLE_KEYS, TrainConfig, apply_switches, load_checkpoint, load_run, read_history, train
+
+# ----------------------------------------------------------------------------- the variants
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One row of the paper's Tables 2-3 and how to train it with ``smlib.train``."""
+
+    name: str
+    label: str  # as printed in the paper
+    table: int  # 2 = comparison with earlier methods, 3 = ablation of the multi-task design
+    paper_fid: float
+    baseline: str | None = None  # TrainConfig.preset(..., baseline=...)
+    switches: tuple[str, ...] = ()  # apply_switches flags turned on, e.g. ("no_foot",)
+
+
+VARIANTS: dict[str, Variant] = {v.name: v for v in (
+    Variant("full", "Ours (full)", 2, 56.73),
+    Variant("no_foot", "w/o foot loss", 3, 74.68, switches=("no_foot",)),
+    Variant("no_root", "w/o root loss", 3, 118.20, switches=("no_root",)),
+    Variant("no_physical", "w/o physical loss", 3, 139.44, switches=("no_physical",)),
+    Variant("no_disc", "w/o discriminator", 3, 106.29, switches=("no_disc",)),
+    Variant("ddpm", "DDPM (Ho et al., 2020)", 2, 198.67, baseline="ddpm"),
+    Variant("findlay", "Findlay et al. (2022)", 2, 158.47, baseline="findlay"),
+)}
+REFERENCE = "full"  # ratios are taken to this variant
+
+
+# ----------------------------------------------------------------------------- budgets
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much compute the study gets: the same for every variant.
+
+    ``train_preset`` picks the network and optimiser (``TrainConfig.preset``); ``batch_size``
+    None keeps the preset's. Evaluation draws ``n_samples`` windows with ``sampler``
+    (``sampler_steps`` DDIM steps; DDPM always runs the full chain).
+    """
+
+    name: str
+    train_preset: str
+    max_steps: int | None  # None: the preset's own
+    n_samples: int
+    sampler: str = "ddim"
+    sampler_steps: int = 50
+    classifier_steps: int | None = None  # None: smlib.evaluate's default
+    n_boot: int = 200
+    batch_size: int | None = None
+    device: str = "auto"
+
+
+BUDGETS: dict[str, Budget] = {
+    # CI and SMLIB_FAST=1: seconds per variant; the numbers only show that the machinery works.
+    "quick": Budget("quick", "cpu", max_steps=4, n_samples=16, sampler_steps=4, classifier_steps=20,
+                    n_boot=20, batch_size=16, device="cpu"),
+    # The 7-variant study in about 50 minutes on 2 laptop cores. Measured: the full model trains at
+    # ~454 clips/s on 2 cores (median of pretrained/cpu/history.csv), i.e. 0.14 s per batch of 64;
+    # on one core no_disc, ddpm and findlay cost 0.82, 0.77 and 0.93 of a full-model step. So
+    # 3000 steps of all seven take ~46 min, plus ~15 s per evaluation. 168 samples = 2 x 84 held-out labels.
+    "cpu": Budget("cpu", "cpu", max_steps=3000, n_samples=168, sampler_steps=50, n_boot=200, device="cpu"),
+    # Reference scale: Table 1's network and batch, the preset's 200k steps, 768 full-chain
+    # DDPM samples per model as in the reference evaluation.
+    "gpu": Budget("gpu", "gpu", max_steps=None, n_samples=768, sampler="ddpm", n_boot=200),
+}
+
+
+def named_budget(preset: str | Budget) -> Budget:
+    """The ``Budget`` called ``preset`` (a ``Budget`` is returned as it is)."""
+    if isinstance(preset, Budget):
+        return preset
+    if preset not in BUDGETS:
+        raise SmlibError(f"unknown ablation preset {preset!r}; valid presets: {', '.join(BUDGETS)}")
+    return BUDGETS[preset]
+
+
+def resolve_budget(preset: str | Budget) -> Budget:
+    """``named_budget(preset)``, except that in fast mode (``SMLIB_FAST=1``) every preset NAME
+    gives ``quick``; a ``Budget`` object is used as it is."""
+    budget = named_budget(preset)
+    return BUDGETS["quick"] if fast_mode() and not isinstance(preset, Budget) else budget
+
+
+def variant_config(variant: str | Variant, budget: str | Budget = "cpu", seed: int = 0,
+                   max_steps: int | None = None, n_channels: int | None = None) -> TrainConfig:
+    """The ``TrainConfig`` of ``variant`` under ``budget``: the preset, then the variant's switches.
+
+    ``n_channels`` (the diffused channel count, from the data) is what ``train`` would set; pass
+    it to compare the result with a saved run's config.
+    """
+    variant = _variant(variant)
+    budget = named_budget(budget)
+    cfg = TrainConfig.preset(budget.train_preset, baseline=variant.baseline)
+    cfg = apply_switches(cfg, **{flag: True for flag in variant.switches})
+    steps = max_steps or budget.max_steps or cfg.max_steps
+    changes: dict[str, Any] = dict(seed=seed, max_steps=steps, device=budget.device,
+                                   checkpoint_every=min(cfg.checkpoint_every, steps),
+                                   log_every=max(1, min(cfg.log_every, steps // 4)))
+    if budget.batch_size is not None:
+        changes["batch_size"] = budget.batch_size
+    if n_channels is not None:
+        changes["model"] = dataclasses.replace(cfg.model, n_channels=n_channels)
+    return dataclasses.replace(cfg, **changes)
+
+
+def _variant(name: str | Variant) -> Variant:
+    if isinstance(name, Variant):
+        return name
+    if name not in VARIANTS:
+        raise SmlibError(f"unknown ablation variant {name!r}; valid variants: {', '.join(VARIANTS)}")
+    return VARIANTS[name]
+
+
+# ----------------------------------------------------------------------------- ratio intervals
+
+
+def ratio_interval(generated: np.ndarray, reference: np.ndarray, real: np.ndarray, n_boot: int = 200,
+                   level: float = 0.95, seed: int = 0) -> tuple[float, float, float]:
+    """``FID(generated, real) / FID(reference, real)`` and its paired bootstrap ``level`` interval.
+
+    Features ``[N, D]``; ``generated`` and ``reference`` have one row per label pair, in the same
+    order (every variant is evaluated on the same labels and seed), so each replicate resamples
+    PAIRS of rows, and one resample of the real set serves numerator and denominator: what the
+    two models share cancels in the ratio as it does in the point value.
+
+    Resampling duplicates points, which inflates both FIDs; the replicates are therefore
+    re-centred on the point value, in log space (a ratio's spread is multiplicative, and a
+    near-zero denominator gives a long upper tail that would drag a mean). Returns
+    ``(ratio, low, high)``; NaNs when the reference's FID is 0.
+    """
+    if len(generated) != len(reference):
+        raise SmlibError(f"paired sets must have one row per label pair: {len(generated)} vs {len(reference)} rows")
+    numerator, denominator = fid(generated, real), fid(reference, real)
+    if not (numerator > 0 and denominator > 0):
+        point = numerator / denominator if denominator > 0 else float("nan")
+        return float(point), float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    logs = np.empty(n_boot)
+    for i in range(n_boot):
+        pairs, r = rng.integers(0, len(generated), len(generated)), real[rng.integers(0, len(real), len(real))]
+        with np.errstate(divide="ignore"):
+            logs[i] = np.log(fid(generated[pairs], r)) - np.log(fid(reference[pairs], r))
+    logs = logs[np.isfinite(logs)]
+    if not len(logs):
+        return float(numerator / denominator), float("nan"), float("nan")
+    point = math.log(numerator / denominator)
+    logs -= np.median(logs) - point
+    tail = 100.0 * (1.0 - level) / 2.0
+    low, high = np.exp(np.percentile(logs, [tail, 100.0 - tail]))
+    return float(numerator / denominator), float(low), float(high)
+
+
+# ----------------------------------------------------------------------------- one run
+
+
+def _file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def shared_classifiers(data: PreparedData, path: Path, steps: int | None = None,
+                       say: Callable[[str], None] = print) -> tuple[Classifiers, str]:
+    """The classifiers every variant is judged by, trained once on the train windows and kept in
+    ``path``; returns them and the file's sha256 (a cached evaluation is valid only for it).
+
+    Two studies started at once on one folder may both train them: each writes its own file and
+    renames it over ``path``, and both then judge by what ``path`` holds."""
+    if not path.is_file():
+        say(f"training the shared classifiers -> {path.name}")
+        mine = train_classifiers(data, steps=steps, seed=0).save(path.with_name(f"{path.name}.{os.getpid()}"))
+        os.replace(mine, path)
+    return load_classifiers(path, data), _file_sha256(path)
+
+
+def _ensure_trained(cfg: TrainConfig, data: PreparedData, run_dir: Path, progress: bool,
+                    say: Callable[[str], None]) -> None:
+    """Train ``run_dir`` to ``cfg.max_steps``: skip it when done, resume it when interrupted."""
+    ckpt_path = run_dir / "checkpoint.pt"
+    if ckpt_path.is_file():
+        state = load_checkpoint(ckpt_path)
+        saved, wanted = state["config"], cfg.to_dict()
+        different = [k for k in sorted(set(saved) | set(wanted))
+                     if k not in RESUMABLE_KEYS and saved.get(k) != wanted.get(k)]
+        if different or state["data_hash"] != data.data_hash:
+            what = ", ".join(different) if different else "the data"
+            raise CheckpointError(f"{ckpt_path} was trained with another {what} than this study "
+                                  f"asks for; delete {run_dir} or choose another --out")
+        if state["step"] >= cfg.max_steps:
+            say(f"{run_dir.name}: trained ({state['step']} steps), skipping")
+            return
+        say(f"{run_dir.name}: resuming at step {state['step']} of {cfg.max_steps}")
+    else:
+        say(f"{run_dir.name}: training {cfg.max_steps} steps")
+    train(cfg, data, run_dir, resume=True, progress=progress)
+
+
+def _evaluation_key(budget: Budget, n_samples: int, seed: int, step: int, classifiers_sha: str) -> dict[str, Any]:
+    return {"n_samples": n_samples, "sampler": budget.sampler, "sampler_steps": budget.sampler_steps,
+            "n_boot": budget.n_boot, "seed": seed, "checkpoint_step": step, "classifiers_sha256": classifiers_sha}
+
+
+def _ensure_evaluated(run_dir: Path, data: PreparedData, classifiers: Classifiers, classifiers_sha: str,
+                      budget: Budget, n_samples: int, seed: int, device: str,
+                      say: Callable[[str], None]) -> dict[str, Any]:
+    """``metrics.json`` of the run, recomputed unless it was made with the same protocol."""
+    metrics_path, features_path = run_dir / "metrics.json", run_dir / "features.npz"
+    run = load_run(run_dir, device=device)
+    key = _evaluation_key(budget, n_samples, seed, run.step, classifiers_sha)
+    if metrics_path.is_file() and features_path.is_file():
+        cached = json.loads(metrics_path.read_text())
+        if cached.get("ablation_key") == key:
+            return cached
+    say(f"{run_dir.name}: evaluating {n_samples} samples ({budget.sampler})")
+    metrics = evaluate_model(run, data, classifiers, n_samples=n_samples, sampler=budget.sampler,
+                             steps=budget.sampler_steps, seed=seed, n_boot=budget.n_boot,
+                             features_path=features_path, say=say)
+    metrics["ablation_key"] = key
+    history = read_history(run_dir)
+    metrics["train_seconds"] = float(history["wall_s"][-1]) if len(history.get("wall_s", ())) else None
+    tmp = metrics_path.with_name(f".{metrics_path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(metrics, indent=2) + "\n")
+    os.replace(tmp, metrics_path)
+    return metrics
+
+
+# ----------------------------------------------------------------------------- the study
+
+#: Columns of ``results/ablation_<preset>.csv``, one row per (variant, seed).
+RUN_COLUMNS = ("variant", "label", "table", "seed", "steps", "train_seconds", "fid", "fid_ci_low",
+               "fid_ci_high", "fid_real_floor", "kid", "kid_ci_low", "kid_ci_high", "style_fid",
+               "style_fid_ci_low", "style_fid_ci_high", "style_fid_real_floor", "content_accuracy",
+               "style_accuracy", "foot_skating_ratio", "jitter_ratio", "ratio_to_full", "ratio_ci_low",
+               "ratio_ci_high", "paper_fid", "paper_ratio", "n_samples", "sampler", "sampler_steps",
+               "eval_seconds")
+#: Columns of ``results/ablation_<preset>_summary.csv``, one row per variant (mean over seeds;
+#: ``*_low``/``*_high`` span the widest per-seed 95% interval, ``fid_std`` is the spread over seeds).
+SUMMARY_COLUMNS = ("variant", "label", "table", "n_seeds", "steps", "train_seconds", "fid", "fid_std",
+                   "fid_low", "fid_high", "fid_real_floor", "kid", "style_fid", "content_accuracy",
+                   "style_accuracy", "foot_skating_ratio", "jitter_ratio", "ratio_to_full", "ratio_low",
+                   "ratio_high", "paper_fid", "paper_ratio")
+
+
+@dataclass
+class AblationResult:
+    """What ``run_ablation`` returns: the rows of both tables and where they were written."""
+
+    preset: str
+    rows: list[dict[str, Any]]
+    summary: list[dict[str, Any]]
+    csv_path: Path
+    summary_path: Path
+    figure_path: Path
+
+    def table(self) -> str:
+        return format_table(self.summary)
+
+
+def _number(value: Any) -> float:
+    """A metric as a float; ``metrics.json`` stores NaN (e.g. a ratio to a zero) as null."""
+    return float("nan") if value is None else float(value)
+
+
+def _run_row(variant: Variant, seed: int, metrics: dict[str, Any], budget: Budget) -> dict[str, Any]:
+    row: dict[str, Any] = {"variant": variant.name, "label": variant.label, "table": variant.table,
+                           "seed": seed, "steps": metrics["checkpoint_step"],
+                           "train_seconds": _number(metrics.get("train_seconds"))}
+    for key in ("fid", "kid", "style_fid"):
+        row[key] = _number(metrics[key])
+        row[f"{key}_ci_low"], row[f"{key}_ci_high"] = map(_number, metrics[f"{key}_ci95"])
+    row |= {key: _number(metrics[key]) for key in ("fid_real_floor", "style_fid_real_floor", "content_accuracy",
+                                                   "style_accuracy", "foot_skating_ratio", "jitter_ratio")}
+    row |= {"paper_fid": variant.paper_fid, "paper_ratio": variant.paper_fid / VARIANTS[REFERENCE].paper_fid,
+            "n_samples": metrics["n_generated"], "sampler": budget.sampler, "sampler_steps": metrics["steps"],
+            "eval_seconds": metrics["seconds_total"]}
+    return row
+
+
+def _add_ratios(rows: list[dict[str, Any]], features: dict[tuple[str, int], Path], n_boot: int) -> None:
+    """Each run's FID ratio to the full model of the same seed, with a paired bootstrap interval."""
+    for row in rows:
+        ref = features.get((REFERENCE, row["seed"]))
+        if ref is None:
+            row["ratio_to_full"] = row["ratio_ci_low"] = row["ratio_ci_high"] = float("nan")
+            continue
+        with np.load(features[(row["variant"], row["seed"])]) as mine, np.load(ref) as full:
+            ratio = ratio_interval(mine["generated"], full["generated"], full["real"], n_boot, seed=row["seed"])
+        row["ratio_to_full"], row["ratio_ci_low"], row["ratio_ci_high"] = ratio
+
+
+class _Columns:
+    """``col("fid")``: one column of some result rows as floats; ``col.mean("fid")``."""
+
+    def __init__(self, rows: list[dict[str, Any]]):
+        self.rows = rows
+
+    def __call__(self, key: str) -> np.ndarray:
+        return np.array([float(r[key]) for r in self.rows])
+
+    def mean(self, key: str) -> float:
+        return float(np.mean(self(key)))
+
+
+def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per variant over its seeds (in ``VARIANTS`` order): means, the spread over seeds,
+    and the widest per-seed interval."""
+    summary = []
+    for name in [v for v in VARIANTS if any(r["variant"] == v for r in rows)]:
+        mine = [r for r in rows if r["variant"] == name]
+        col = _Columns(mine)
+        mean = col.mean
+        first = mine[0]
+        summary.append({
+            "variant": name, "label": first["label"], "table": first["table"], "n_seeds": len(mine),
+            "steps": int(max(col("steps"))), "train_seconds": mean("train_seconds"),
+            "fid": mean("fid"), "fid_std": float(np.std(col("fid"), ddof=1)) if len(mine) > 1 else float("nan"),
+            "fid_low": float(col("fid_ci_low").min()), "fid_high": float(col("fid_ci_high").max()),
+            **{k: mean(k) for k in ("fid_real_floor", "kid", "style_fid", "content_accuracy", "style_accuracy",
+                                    "foot_skating_ratio", "jitter_ratio", "ratio_to_full")},
+            "ratio_low": float(col("ratio_ci_low").min()), "ratio_high": float(col("ratio_ci_high").max()),
+            "paper_fid": first["paper_fid"], "paper_ratio": first["paper_ratio"],
+        })
+    return summary
+
+
+def _format_value(value: Any) -> Any:
+    if isinstance(value, float):
+        return "nan" if not math.isfinite(value) else f"{value:.6g}"
+    return value
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]], columns: Sequence[str]) -> Path:
+    """Write ``rows`` (dicts) with ``columns`` as the header; floats to 6 significant digits."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, columns, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows({k: _format_value(v) for k, v in row.items()} for row in rows)
+    return path
+
+
+def read_csv(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """A results CSV back as dicts, numbers as floats (ints where whole) and text as text."""
+    def parse(value: str) -> Any:
+        try:
+            number = float(value)
+        except ValueError:
+            return value
+        return int(number) if number.is_integer() and "." not in value and "e" not in value else number
+
+    with open(path, newline="") as f:
+        return [{k: parse(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def run_ablation(preset: str | Budget, data: PreparedData | str | os.PathLike, out_dir: str | os.PathLike,
+                 variants: Sequence[str] = tuple(VARIANTS), seeds: Sequence[int] = (0,),
+                 max_steps: int | None = None, n_samples: int | None = None, progress: bool = True,
+                 results_dir: str | os.PathLike | None = None, device: str | None = None,
+                 say: Callable[[str], None] = print) -> AblationResult:
+    """Train and evaluate every ``variant`` x ``seed`` the same way; write the tables and chart.
+
+    ``preset``: ``quick`` | ``cpu`` | ``gpu`` (``BUDGETS``; fast mode forces ``quick``) or a ``Budget``.
+    ``max_steps`` / ``n_samples`` override the budget's for every variant alike. Runs live in
+    ``out_dir/runs/<variant>-s<seed>/``; finished ones are skipped and interrupted ones resume.
+    The results go to ``results_dir`` (default ``out_dir/results``).
+    """
+    budget = resolve_budget(preset)
+    if budget.name != preset and not isinstance(preset, Budget):
+        say(f"fast mode (SMLIB_FAST=1): using the quick budget instead of {preset!r}")
+    names = [_variant(v).name for v in ([variants] if isinstance(variants, str) else variants)]
+    if not names or not seeds:
+        raise SmlibError("run_ablation needs at least one variant and one seed")
+    if len(set(names)) != len(names) or len(set(seeds)) != len(seeds):
+        raise SmlibError(f"variants and seeds must not repeat; got {names} and {list(seeds)}")
+    if max_steps is not None and max_steps < 1:
+        raise SmlibError(f"max_steps={max_steps}; expected a positive number of training steps")
+    n_samples = budget.n_samples if n_samples is None else int(n_samples)
+    if n_samples < 2:
+        raise SmlibError(f"n_samples={n_samples}; FID needs at least 2 generated windows")
+    if not isinstance(data, PreparedData):
+        data = load_dataset(data, progress=progress)
+    device = device or budget.device
+    eval_device = "cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device)
+    if device != budget.device:
+        budget = dataclasses.replace(budget, device=device)
+    out_dir = Path(out_dir)
+    results = Path(results_dir) if results_dir is not None else out_dir / "results"
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    classifiers, classifiers_sha = shared_classifiers(data, out_dir / "classifiers.pt", budget.classifier_steps, say)
+    rows, features = [], {}
+    for name in names:
+        variant = VARIANTS[name]
+        multitask = variant.baseline is None
+        channels = len(data.normalizer.active) + (0 if multitask else 4)
+        for seed in seeds:
+            run_dir = out_dir / "runs" / f"{name}-s{seed}"
+            cfg = variant_config(variant, budget, seed, max_steps, n_channels=channels)
+            _ensure_trained(cfg, data, run_dir, progress, say)
+            metrics = _ensure_evaluated(run_dir, data, classifiers, classifiers_sha, budget, n_samples, seed,
+                                        eval_device, say)
+            rows.append(_run_row(variant, seed, metrics, budget))
+            features[(name, seed)] = run_dir / "features.npz"
+    _add_ratios(rows, features, budget.n_boot)
+    summary = summarise(rows)
+    csv_path = write_csv(results / f"ablation_{budget.name}.csv", rows, RUN_COLUMNS)
+    summary_path = write_csv(results / f"ablation_{budget.name}_summary.csv", summary, SUMMARY_COLUMNS)
+    figure_path = results / f"ablation_{budget.name}.png"
+    figure = plot_ablation(summary, rows, title=f"preset {budget.name}")
+    figure.savefig(figure_path)
+    plt.close(figure)
+    return AblationResult(budget.name, rows, summary, csv_path, summary_path, figure_path)
+
+
+# ----------------------------------------------------------------------------- reporting
+
+
+def format_table(summary: list[dict[str, Any]]) -> str:
+    """The summary as a text table: measured FID (interval), its floor, ratio to full vs the paper's."""
+    header = (f"{'model':26} {'steps':>6} {'FID':>9} {'95% interval':>19} {'floor':>8} "
+              f"{'ratio':>6} {'ratio interval':>15} {'paper':>7} {'ratio':>6}")
+    lines = [header, "-" * len(header)]
+    for r in summary:
+        seeds = f" x{r['n_seeds']}" if r["n_seeds"] > 1 else ""
+        fid_ci = f"[{r['fid_low']:.3g}, {r['fid_high']:.3g}]"
+        ratio_ci = f"[{r['ratio_low']:.2f}, {r['ratio_high']:.2f}]"
+        lines.append(f"{r['label'] + seeds:26} {r['steps']:>6} {r['fid']:9.3g} {fid_ci:>19} "
+                     f"{r['fid_real_floor']:8.3g} {r['ratio_to_full']:6.2f} {ratio_ci:>15} "
+                     f"{r['paper_fid']:7.2f} {r['paper_ratio']:6.2f}")
+    return "\n".join(lines)
+
+
+def compare_with_paper(summary: list[dict[str, Any]]) -> dict[str, Any]:
+    """How well the measured FID ORDER matches the paper's: Kendall's tau over the variants, and
+    the pairs ordered as in the paper ("agree"), the other way ("disagree") or not resolved.
+
+    A pair with the full model is resolved when the other variant's paired ratio interval
+    excludes 1; any other pair when the two FID intervals do not overlap.
+    """
+    from scipy.stats import kendalltau
+
+    agree, disagree, unresolved = [], [], []
+    for i, a in enumerate(summary):
+        for b in summary[i + 1:]:
+            other = b if a["variant"] == REFERENCE else a if b["variant"] == REFERENCE else None
+            if other is not None and math.isfinite(other["ratio_low"]) and math.isfinite(other["ratio_high"]):
+                resolved = other["ratio_low"] > 1 or other["ratio_high"] < 1
+            else:
+                resolved = a["fid_high"] < b["fid_low"] or b["fid_high"] < a["fid_low"]
+            pair = (a["variant"], b["variant"])
+            if not resolved:
+                unresolved.append(pair)
+            elif (a["fid"] < b["fid"]) == (a["paper_fid"] < b["paper_fid"]):
+                agree.append(pair)
+            else:
+                disagree.append(pair)
+    tau = (kendalltau([r["fid"] for r in summary], [r["paper_fid"] for r in summary]).statistic
+           if len(summary) > 1 else float("nan"))
+    return {"kendall_tau": float(tau), "agree": agree, "disagree": disagree, "unresolved": unresolved}
+
+
+def plot_ablation(summary: list[dict[str, Any]], rows: list[dict[str, Any]] = (), title: str | None = None) -> Figure:
+    """Two panels: measured FID per variant with its interval, the real floor and (given the
+    per-run ``rows``) one dot per seed; and FID / FID(full), measured with its interval, next to
+    the paper's."""
+    labels = [r["label"] for r in summary]
+    y = np.arange(len(summary))
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 0.45 * len(summary) + 1.8), dpi=100, sharey=True,
+                                      layout="constrained")
+    fids = np.array([r["fid"] for r in summary])
+    err = np.array([[r["fid"] - r["fid_low"] for r in summary], [r["fid_high"] - r["fid"] for r in summary]])
+    left.barh(y, fids, xerr=err, color="#4c72b0", capsize=3)
+    position = {r["variant"]: i for i, r in enumerate(summary)}
+    seeds = [(r["fid"], position[r["variant"]]) for r in rows if r["variant"] in position]
+    if len(seeds) > len(summary):  # several seeds: show each
+        left.plot(*zip(*seeds), "o", ms=3, color="k", label="one seed")
+    floor = np.nanmean([r["fid_real_floor"] for r in summary])
+    left.axvline(floor, color="k", ls="--", lw=1, label=f"real data at this count ({floor:.3g})")
+    left.set_yticks(y, labels)
+    left.invert_yaxis()
+    left.set_xlabel("FID (this repository's classifier; lower is better)")
+    left.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncols=2, fontsize=8, frameon=False)
+
+    ratios = np.array([r["ratio_to_full"] for r in summary], float)
+    right.plot([r["paper_ratio"] for r in summary], y + 0.15, "D", color="#888888", label="paper (Tables 2-3)")
+    shown = np.isfinite(ratios)
+    if shown.any():
+        low = np.array([r["ratio_low"] for r in summary], float)
+        high = np.array([r["ratio_high"] for r in summary], float)
+        right.errorbar(ratios[shown], y[shown] - 0.15, xerr=[(ratios - low)[shown], (high - ratios)[shown]],
+                       fmt="o", color="#dd8452", capsize=3, label="measured, 95% interval")
+    right.axvline(1.0, color="k", lw=1)
+    right.set_xscale("log")
+    right.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+    right.xaxis.set_major_formatter(ScalarFormatter())
+    right.xaxis.set_minor_formatter(NullFormatter())
+    right.set_xlabel("FID / FID(full model), log scale")
+    right.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncols=2, fontsize=8, frameon=False)
+    if title:
+        fig.suptitle(f"Tables 2-3 reproduced ({title})")
+    return fig
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", choices=tuple(BUDGETS), default="cpu",
+                        help="budget: quick (seconds), cpu (~50 min on 2 cores), gpu (reference scale)")
+    parser.add_argument("--data", help="BVH folder, mocap_xia.zip or prepared .npz "
+                                       "(default: $SMLIB_DATA or the downloaded 56-file subset)")
+    parser.add_argument("--out", required=True, type=Path, help="study folder (runs/, classifiers.pt, results/)")
+    parser.add_argument("--results", type=Path, help="where the CSVs and the chart go (default OUT/results)")
+    parser.add_argument("--variants", nargs="+", choices=tuple(VARIANTS), default=list(VARIANTS), metavar="VARIANT",
+                        help=f"which models (default all): {', '.join(VARIANTS)}")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0], metavar="SEED", help="training seeds (default 0)")
+    parser.add_argument("--max-steps", type=int, help="training steps per variant (default: the budget's)")
+    parser.add_argument("--n-samples", type=int, help="generated windows per evaluation (default: the budget's)")
+    parser.add_argument("--device", help="auto, cpu or cuda[:N] (default: the budget's)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def cli_main(args: argparse.Namespace) -> int:
+    try:
+        source = args.data if args.data is not None else data_dir()
+        if source is None:
+            from smlib.data import ensure_xia
+
+            source = ensure_xia()
+        start = time.perf_counter()
+        result = run_ablation(args.preset, load_dataset(source, progress=not args.quiet), args.out,
+                              variants=args.variants, seeds=args.seeds, max_steps=args.max_steps,
+                              n_samples=args.n_samples, progress=not args.quiet, results_dir=args.results,
+                              device=args.device)
+    except SmlibError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    print(result.table())
+    agreement = compare_with_paper(result.summary)
+    print(f"\nKendall tau (measured vs paper order): {agreement['kendall_tau']:.2f}; pairs ordered as in the "
+          f"paper {len(agreement['agree'])}, the other way {len(agreement['disagree'])}, within the "
+          f"intervals {len(agreement['unresolved'])}")
+    print(f"wrote {result.csv_path}, {result.summary_path.name} and {result.figure_path.name} "
+          f"in {time.perf_counter() - start:.0f} s")
+    return 0
