@@ -17,9 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -37,16 +35,9 @@ from smlib.features import features_to_motion, motion_to_features  # noqa: E402
 from smlib.models import Denoiser, ModelConfig  # noqa: E402
 from smlib.postprocess import foot_skating, remove_foot_skating, smooth_features  # noqa: E402
 from smlib.train import Run, TrainConfig  # noqa: E402
+from timing import best_of  # noqa: E402
 
 
-def best_of(repeats: int, run: Callable[[], object]) -> float:
-    """Minimum wall time over ``repeats`` runs, in seconds (the least disturbed by other load)."""
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def generated_like(features: np.ndarray, seed: int) -> np.ndarray:

@@ -14,15 +14,14 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
-from typing import Callable
 
 import torch
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout without installing
 from smlib.diffusion import Diffusion  # noqa: E402
+from timing import best_of  # noqa: E402
 
 N_STYLES, N_CONTENTS, CHANNELS, FRAMES = 8, 6, 104, 32
 
@@ -54,14 +53,6 @@ class ZeroCostModel:
         return self.out
 
 
-def best_of(repeats: int, run: Callable[[], object]) -> float:
-    """Minimum wall time over ``repeats`` runs, in seconds (the least disturbed by other load)."""
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def main() -> None:
