@@ -7,8 +7,10 @@ Paper section 4.1 applies "a Gaussian filter and inverse kinematics" to generate
 - ``smooth_features``: a Gaussian filter along time on the 132 feature channels.
 - ``remove_foot_skating``: feet that the contact channels say are planted are pinned in place
   and the legs are re-posed by inverse kinematics (IK) so the ankles and toes reach the pins;
-  the rest of the body is untouched. Unlike the reference (bug B11) the contacts are thresholded
-  at 0.5, and feet are pinned at the height where they actually stand, not forced to y = 0.
+  the rest of the body is untouched. The leg IK (``solve_leg_ik``) is damped least squares in
+  torch (float64 on CPU, analytic lever-arm Jacobian, every frame at once); numpy in and out.
+  Unlike the reference (bug B11) the contacts are thresholded at 0.5, and feet are pinned at
+  the height where they actually stand, not forced to y = 0.
 - ``foot_skating``: the metric, mean horizontal foot speed while in contact.
 - ``export_bvh``: features -> BVH on the CMU skeleton at 30 fps.
 """
@@ -26,7 +28,6 @@ from scipy.ndimage import gaussian_filter1d
 from smlib.bvh import Motion, write_bvh
 from smlib.errors import SmlibError
 from smlib.features import CONTACT_CHANNELS, POSITION_CHANNELS, ROTATION_CHANNELS, YAW_CHANNEL, features_to_motion
-from smlib.kinematics import forward_kinematics
 from smlib.rotations import quat_mul, quat_normalize, quat_to_matrix
 from smlib.skeleton import FOOT_JOINTS
 
@@ -163,11 +164,42 @@ def contact_targets(positions: np.ndarray, contacts: np.ndarray, blend: int = 5)
 
 
 # ----------------------------------------------------------------------------------------- IK
-def _rotvec_to_quat(v: np.ndarray) -> np.ndarray:
+def _rotvec_to_quat(v: torch.Tensor) -> torch.Tensor:
     """Unit quaternions ``[..., 4]`` of rotation vectors ``[..., 3]`` (axis * angle in radians)."""
-    angle = np.linalg.norm(v, axis=-1, keepdims=True)
-    scale = np.where(angle > 1e-12, np.sin(angle / 2) / np.maximum(angle, 1e-12), 0.5)
-    return np.concatenate([np.cos(angle / 2), scale * v], axis=-1)
+    angle = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    scale = torch.where(angle > 1e-12, torch.sin(angle / 2) / angle.clamp_min(1e-12), 0.5)
+    return torch.cat([torch.cos(angle / 2), scale * v], dim=-1)
+
+
+def _leg_jacobian(axes: torch.Tensor, positions: torch.Tensor, moving: int) -> torch.Tensor:
+    """``J [2, T, 6, 3 * moving]``: effector motion per small turn of each moving joint about its local axes.
+
+    ``axes [2, T, moving, 3, 3]`` are the joints' world rotation matrices (columns = local axes),
+    ``positions [2, T, 4, 3]`` the chain's joints. A turn of joint ``j`` about unit axis ``a``
+    moves effector ``p`` by ``a x (p - p_j)`` (the lever arm). Rows are (effector, xyz),
+    columns (joint, axis).
+    """
+    axes = axes.transpose(-1, -2)[:, :, :, None, :, :]  # [2, T, joint, 1, axis, 3]
+    lever = (positions[:, :, None, 2:, :] - positions[:, :, :moving, None, :])[:, :, :, :, None, :]
+    columns = torch.linalg.cross(axes, lever)  # [2, T, joint, effector, axis, 3]
+    return columns.permute(0, 1, 3, 5, 2, 4).reshape(*positions.shape[:2], 6, 3 * moving)
+
+
+def _chain_fk(base_mat: torch.Tensor, base_pos: torch.Tensor, offsets: torch.Tensor,
+              local: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Forward kinematics of leg chains: ``positions [2, T, L, 3]`` and world matrices ``[2, T, L, 3, 3]``.
+
+    ``base_mat [2, T, 3, 3]`` is the world rotation above the first joint, which sits at
+    ``base_pos [2, T, 3]``; ``offsets [2, T, L, 3]`` and local rotations ``local [2, T, L, 4]``.
+    Joint ``k`` hangs from joint ``k - 1``. (A plain loop over the chain: cheaper than the
+    general ``forward_kinematics`` for four joints.)
+    """
+    local_mat = quat_to_matrix(quat_normalize(local))
+    world, positions = [base_mat @ local_mat[:, :, 0]], [base_pos]
+    for k in range(1, local.shape[2]):
+        positions.append(positions[-1] + (world[-1] @ offsets[:, :, k, :, None])[..., 0])
+        world.append(world[-1] @ local_mat[:, :, k])
+    return torch.stack(positions, dim=2), torch.stack(world, dim=2)
 
 
 def solve_leg_ik(
@@ -181,43 +213,44 @@ def solve_leg_ik(
 
     Each leg is a chain hanging from a fixed hip: upper leg, lower leg, foot, toe (``legs``;
     CMU ``(2, 3, 4, 5)`` and ``(7, 8, 9, 10)``); its foot and toe are the effectors (targets in
-    contact-channel order). Damped least squares (Levenberg-Marquardt IK), for every frame and
-    both legs at once: the Jacobian of an effector ``p`` for a small turn of joint ``j`` about
-    world axis ``a`` is ``a x (p - p_j)`` (the lever arm), with the axes the three local axes of
-    the hip, knee and ankle. Each iteration solves ``dtheta = J^T (J J^T + damping^2 I)^-1 e``
-    for the error ``e`` and turns the joints by ``dtheta`` in their local frames. Frames whose
-    targets are already met get ``dtheta = 0``, so they keep their pose exactly.
+    contact-channel order). Damped least squares (Levenberg-Marquardt IK) in torch (float64,
+    CPU), for every frame and both legs at once: the Jacobian of an effector ``p`` for a small
+    turn of joint ``j`` about world axis ``a`` is ``a x (p - p_j)`` (the lever arm), with the
+    axes the three local axes of the hip, knee and ankle. Each iteration solves
+    ``dtheta = J^T (J J^T + damping^2 I)^-1 e`` for the error ``e`` and turns the joints by
+    ``dtheta`` in their local frames. Frames whose targets are already met get ``dtheta = 0``,
+    so they keep their pose exactly. numpy in, numpy out.
     """
     legs = np.asarray(legs)  # [2, 4]
     T = motion.n_frames
     world, global_rot = motion.world_positions(return_rotations=True)
-    base_rot = np.moveaxis(global_rot[:, motion.parents[legs[:, 0]]], 0, 1)  # [2, T, 4] above the hips
-    base_pos = np.moveaxis(world[:, legs[:, 0]], 0, 1)  # [2, T, 3] the hips (fixed)
     offsets = motion.local_offsets()  # [J, 3], or [T, J, 3] when joints carry translations
     offsets = offsets[legs][:, None] if offsets.ndim == 2 else np.moveaxis(offsets[:, legs], 0, 1)
-    offsets = np.broadcast_to(offsets, (2, T, legs.shape[1], 3))
-    local = np.moveaxis(motion.rotations[:, legs], 0, 1).copy()  # [2, T, 4, 4]
-    target = np.moveaxis(targets.reshape(T, 2, 2, 3), 0, 1)  # [2, T, 2, 3] foot, toe
-    chain_parents = list(range(-1, legs.shape[1] - 1))
+
+    def tensor(x: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float64))
+
+    base_rot = tensor(np.moveaxis(global_rot[:, motion.parents[legs[:, 0]]], 0, 1))  # [2, T, 4] above the hips
+    base_pos = tensor(np.moveaxis(world[:, legs[:, 0]], 0, 1))  # [2, T, 3] the hips (fixed)
+    offsets = tensor(offsets).expand(2, T, legs.shape[1], 3)
+    local = tensor(np.moveaxis(motion.rotations[:, legs], 0, 1))  # [2, T, 4, 4]
+    target = tensor(np.moveaxis(targets.reshape(T, 2, 2, 3), 0, 1))  # [2, T, 2, 3] foot, toe
+    base_mat = quat_to_matrix(quat_normalize(base_rot))
     moving = 3  # hip, knee, ankle turn; the toe joint moves nothing that is tracked
-    for _ in range(iterations):
-        chain = np.concatenate([quat_mul(base_rot, local[:, :, 0])[:, :, None], local[:, :, 1:]], axis=2)
-        positions, rotations = forward_kinematics(chain, base_pos, offsets, chain_parents, return_rotations=True)
-        error = (target - positions[:, :, 2:]).reshape(2, T, 6)
-        if np.abs(error).max() < 1e-6:
-            break
-        axes = quat_to_matrix(rotations[:, :, :moving])  # [2, T, 3 joints, 3, 3]: columns = local axes
-        axes = np.swapaxes(axes, -1, -2)  # [..., axis i, xyz]
-        lever = positions[:, :, None, 2:, :] - positions[:, :, :moving, None, :]  # [2, T, joint, effector, 3]
-        columns = np.cross(axes[:, :, :, None, :, :], lever[:, :, :, :, None, :])  # [2, T, joint, effector, axis, 3]
-        # rows: (effector, xyz), columns: (joint, axis)
-        jacobian = columns.transpose(0, 1, 3, 5, 2, 4).reshape(2, T, 6, 3 * moving)
-        jjt = jacobian @ np.swapaxes(jacobian, -1, -2) + damping**2 * np.eye(6)
-        step = (np.swapaxes(jacobian, -1, -2) @ np.linalg.solve(jjt, error[..., None]))[..., 0]
-        turn = _rotvec_to_quat(step.reshape(2, T, moving, 3))
-        local[:, :, :moving] = quat_normalize(quat_mul(local[:, :, :moving], turn))
+    eye = torch.eye(6, dtype=torch.float64)
+    with torch.no_grad():
+        for _ in range(iterations):
+            positions, axes = _chain_fk(base_mat, base_pos, offsets, local)
+            error = (target - positions[:, :, 2:]).reshape(2, T, 6)
+            if error.abs().max() < 1e-6:
+                break
+            jacobian = _leg_jacobian(axes[:, :, :moving], positions, moving)
+            jjt = jacobian @ jacobian.transpose(-1, -2) + damping**2 * eye
+            step = (jacobian.transpose(-1, -2) @ torch.linalg.solve(jjt, error[..., None]))[..., 0]
+            turn = _rotvec_to_quat(step.reshape(2, T, moving, 3))
+            local = torch.cat([quat_normalize(quat_mul(local[:, :, :moving], turn)), local[:, :, moving:]], dim=2)
     rotations_out = motion.rotations.copy()
-    rotations_out[:, legs] = np.moveaxis(local, 0, 1)
+    rotations_out[:, legs] = np.moveaxis(local.numpy(), 0, 1)
     return rotations_out
 
 
