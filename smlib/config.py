@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 T = TypeVar("T")
 
@@ -35,3 +35,16 @@ def data_dir() -> Path | None:
 def repo_root() -> Path:
     """The source checkout holding this package (pretrained checkpoints live there)."""
     return Path(__file__).resolve().parent.parent
+
+
+def dataclass_from_dict(cls: type[T], values: dict[str, Any]) -> T:
+    """``cls(**values)`` for a config dataclass, naming any unknown field instead of a TypeError."""
+    import dataclasses
+
+    from smlib.errors import SmlibError
+
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise SmlibError(f"unknown {cls.__name__} fields {unknown}; expected a subset of {sorted(names)}")
+    return cls(**values)

@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from smlib.config import dataclass_from_dict
 from smlib.errors import SmlibError
 
 TERMS = ("noise", "foot", "root", "adversarial", "velocity", "acceleration")
@@ -176,11 +177,7 @@ class LossWeights:
 
     @classmethod
     def from_dict(cls, values: dict) -> "LossWeights":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - names)
-        if unknown:
-            raise SmlibError(f"unknown LossWeights fields {unknown}; expected a subset of {sorted(names)}")
-        return cls(**values)
+        return dataclass_from_dict(cls, values)
 
 
 def total_loss(terms: dict[str, Tensor], weights: LossWeights) -> tuple[Tensor, dict[str, Tensor]]:

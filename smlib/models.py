@@ -29,11 +29,16 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from smlib.config import dataclass_from_dict
 from smlib.errors import SmlibError
 
 PREDICTIONS = ("eps", "x0", "v")
 ROOT_CHANNELS = 4  # root x, y (height), z, yaw
 CONTACT_CHANNELS = 4  # left ankle, left toe, right ankle, right toe
+
+
+#: The simpler network of the Findlay et al. (2022) baseline: no heads, no attention.
+FINDLAY_NETWORK = dict(multitask=False, attention_levels=(), mid_attention=False)
 
 
 @dataclass
@@ -120,7 +125,7 @@ class ModelConfig:
             raise SmlibError(f"unknown model preset {name!r}; choose from {sorted(presets)}")
         values = dict(presets[name])
         if baseline == "findlay":
-            values.update(multitask=False, attention_levels=(), mid_attention=False)
+            values.update(FINDLAY_NETWORK)
         elif baseline is not None:
             raise SmlibError(f"unknown baseline {baseline!r}; choose from ['findlay'] or None")
         values.update(overrides)
@@ -131,11 +136,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> "ModelConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - names)
-        if unknown:
-            raise SmlibError(f"unknown ModelConfig fields {unknown}; expected a subset of {sorted(names)}")
-        return cls(**values)
+        return dataclass_from_dict(cls, values)
 
 
 def timestep_embedding(t: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:

@@ -56,7 +56,7 @@ from smlib.data import Normalizer, PreparedData, load_dataset
 from smlib.diffusion import Diffusion, drop_labels
 from smlib.errors import CheckpointError, DataError, SmlibError
 from smlib.losses import LossWeights
-from smlib.models import Denoiser, Discriminator, ModelConfig
+from smlib.models import FINDLAY_NETWORK, Denoiser, Discriminator, ModelConfig
 
 FORMAT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -180,9 +180,7 @@ def apply_switches(cfg: TrainConfig, *, no_foot: bool = False, no_root: bool = F
         if baseline not in BASELINES:
             raise SmlibError(f"unknown baseline {baseline!r}; valid baselines: {', '.join(BASELINES)}")
         switches.update(losses.ABLATIONS[baseline])
-        model = dataclasses.replace(model, multitask=False)
-        if baseline == "findlay":
-            model = dataclasses.replace(model, attention_levels=(), mid_attention=False)
+        model = dataclasses.replace(model, **(FINDLAY_NETWORK if baseline == "findlay" else {"multitask": False}))
     off = {"use_foot": no_foot, "use_root": no_root, "use_physical": no_physical,
            "use_discriminator": no_disc}
     switches.update({name: False for name, is_off in off.items() if is_off})
