@@ -280,7 +280,8 @@ def _ensure_evaluated(run_dir: Path, data: PreparedData, classifiers: Classifier
 
 #: Columns of ``results/ablation_<preset>.csv``, one row per (variant, seed).
 RUN_COLUMNS = ("variant", "label", "table", "seed", "steps", "train_seconds", "fid", "fid_ci_low",
-               "fid_ci_high", "fid_real_floor", "kid", "kid_ci_low", "kid_ci_high", "style_fid",
+               "fid_ci_high", "fid_real_floor", "fid_real_floor_matched", "kid", "kid_ci_low",
+               "kid_ci_high", "style_fid",
                "style_fid_ci_low", "style_fid_ci_high", "style_fid_real_floor", "content_accuracy",
                "style_accuracy", "foot_skating_ratio", "jitter_ratio", "ratio_to_full", "ratio_ci_low",
                "ratio_ci_high", "paper_fid", "paper_ratio", "n_samples", "sampler", "sampler_steps",
@@ -288,7 +289,8 @@ RUN_COLUMNS = ("variant", "label", "table", "seed", "steps", "train_seconds", "f
 #: Columns of ``results/ablation_<preset>_summary.csv``, one row per variant (mean over seeds;
 #: ``*_low``/``*_high`` span the widest per-seed 95% interval, ``fid_std`` is the spread over seeds).
 SUMMARY_COLUMNS = ("variant", "label", "table", "n_seeds", "steps", "train_seconds", "fid", "fid_std",
-                   "fid_low", "fid_high", "fid_real_floor", "kid", "style_fid", "content_accuracy",
+                   "fid_low", "fid_high", "fid_real_floor", "fid_real_floor_matched", "kid", "style_fid",
+                   "content_accuracy",
                    "style_accuracy", "foot_skating_ratio", "jitter_ratio", "ratio_to_full", "ratio_low",
                    "ratio_high", "paper_fid", "paper_ratio")
 
@@ -320,7 +322,8 @@ def _run_row(variant: Variant, seed: int, metrics: dict[str, Any], budget: Budge
     for key in ("fid", "kid", "style_fid"):
         row[key] = _number(metrics[key])
         row[f"{key}_ci_low"], row[f"{key}_ci_high"] = map(_number, metrics[f"{key}_ci95"])
-    row |= {key: _number(metrics[key]) for key in ("fid_real_floor", "style_fid_real_floor", "content_accuracy",
+    row |= {key: _number(metrics.get(key)) for key in ("fid_real_floor", "fid_real_floor_matched",
+                                                        "style_fid_real_floor", "content_accuracy",
                                                    "style_accuracy", "foot_skating_ratio", "jitter_ratio")}
     row |= {"paper_fid": variant.paper_fid, "paper_ratio": variant.paper_fid / VARIANTS[REFERENCE].paper_fid,
             "n_samples": metrics["n_generated"], "sampler": budget.sampler, "sampler_steps": metrics["steps"],
@@ -367,7 +370,8 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "steps": int(max(col("steps"))), "train_seconds": mean("train_seconds"),
             "fid": mean("fid"), "fid_std": float(np.std(col("fid"), ddof=1)) if len(mine) > 1 else float("nan"),
             "fid_low": float(col("fid_ci_low").min()), "fid_high": float(col("fid_ci_high").max()),
-            **{k: mean(k) for k in ("fid_real_floor", "kid", "style_fid", "content_accuracy", "style_accuracy",
+            **{k: mean(k) for k in ("fid_real_floor", "fid_real_floor_matched", "kid", "style_fid",
+                                    "content_accuracy", "style_accuracy",
                                     "foot_skating_ratio", "jitter_ratio", "ratio_to_full")},
             "ratio_low": float(col("ratio_ci_low").min()), "ratio_high": float(col("ratio_ci_high").max()),
             "paper_fid": first["paper_fid"], "paper_ratio": first["paper_ratio"],

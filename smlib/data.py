@@ -303,6 +303,11 @@ def _concat(parts: list[Array], axis: int) -> Array:
     return np.concatenate(parts, axis=axis)
 
 
+def _wrap_angle(a: Array) -> Array:
+    """Angles wrapped to (-pi, pi] (numpy or torch)."""
+    return np.pi - (np.pi - a) % (2 * np.pi)
+
+
 def _unit_quaternions(x: Array) -> Array:
     """Renormalise the 31 joint-major quaternions in channels 0..123 of ``x [..., 128, T]``."""
     rotations = x[..., :N_ROTATION, :]
@@ -326,12 +331,16 @@ class Normalizer:
     ``DEFAULT_STD_FLOOR`` stops amplifying motion below about a degree. ``constant`` marks the
     channels whose training values never change (identity joints: their z-score is always 0);
     ``active`` lists the other rotation channels, the ones the diffusion model sees.
+
+    ``root_velocity_std`` is the spread of the root's per-frame steps (x, y, z, wrapped yaw):
+    the unit of the root-velocity head (``root_velocity``, ``integrate_root``).
     """
 
     mean: np.ndarray  # [128] float64
     std: np.ndarray  # [128] float64, floored
     constant: np.ndarray  # [128] bool
     std_floor: float = DEFAULT_STD_FLOOR
+    root_velocity_std: np.ndarray | None = None  # [4] float64
 
     @classmethod
     def fit(cls, windows: np.ndarray, std_floor: float = DEFAULT_STD_FLOOR) -> Normalizer:
@@ -341,7 +350,10 @@ class Normalizer:
         frames = windows[..., :N_MOTION].reshape(-1, N_MOTION).astype(np.float64)
         constant = frames.max(axis=0) == frames.min(axis=0)
         std = np.maximum(frames.std(axis=0), std_floor)
-        return cls(frames.mean(axis=0), std, constant, float(std_floor))
+        steps = np.diff(windows[..., N_ROTATION:N_MOTION].astype(np.float64), axis=1)
+        steps[..., 3] = _wrap_angle(steps[..., 3])
+        step_std = np.maximum(steps.reshape(-1, 4).std(axis=0), 1e-6)
+        return cls(frames.mean(axis=0), std, constant, float(std_floor), step_std)
 
     def __repr__(self) -> str:
         return (f"Normalizer({len(self.active)} active rotation channels, "
@@ -390,22 +402,65 @@ class Normalizer:
             return joined.transpose(-1, -2)
         return np.swapaxes(joined, -1, -2)
 
+    def _root_raw(self, root: torch.Tensor) -> torch.Tensor:
+        mean, std = (torch.as_tensor(a[N_ROTATION:], dtype=root.dtype, device=root.device)
+                     for a in (self.mean, self.std))
+        return root * std[:, None] + mean[:, None]
+
+    def _step_std(self, like: torch.Tensor) -> torch.Tensor:
+        if self.root_velocity_std is None:
+            raise DataError("this Normalizer has no root_velocity_std; refit it with Normalizer.fit")
+        return torch.as_tensor(self.root_velocity_std, dtype=like.dtype, device=like.device)[:, None]
+
+    def root_velocity(self, root: torch.Tensor) -> torch.Tensor:
+        """Normalised root ``[B, 4, T]`` -> its per-frame steps ``[B, 4, T - 1]`` in units of
+        ``root_velocity_std`` (the yaw step wrapped to (-pi, pi]). Torch, differentiable."""
+        steps = self._root_raw(root).diff(dim=-1)
+        steps = torch.cat([steps[:, :3], _wrap_angle(steps[:, 3:])], dim=1)
+        return steps / self._step_std(steps)
+
+    def integrate_root(self, root: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
+        """A smooth normalised root ``[B, 4, T]``: the path of ``velocity`` (``[B, 4, T - 1]``
+        steps, as ``root_velocity`` gives) placed at the mean position of ``root`` ``[B, 4, T]``.
+
+        Absolute position and facing cannot be seen in the rotations, so a head that regresses
+        them frame by frame adds independent per-frame errors, and real root motion is smooth to
+        a few thousandths of its spread. The path carries the motion; ``root`` only its place.
+        The yaw is placed by its circular mean and wrapped to (-pi, pi].
+        """
+        raw = self._root_raw(root)
+        steps = velocity * self._step_std(velocity)
+        path = torch.cat([torch.zeros_like(steps[..., :1]), steps.cumsum(dim=-1)], dim=-1)
+        offset = (raw - path).mean(dim=-1, keepdim=True)
+        yaw = raw[:, 3:] - path[:, 3:]
+        offset_yaw = torch.atan2(yaw.sin().mean(-1, keepdim=True), yaw.cos().mean(-1, keepdim=True))
+        placed = path + torch.cat([offset[:, :3], offset_yaw], dim=1)
+        placed = torch.cat([placed[:, :3], _wrap_angle(placed[:, 3:])], dim=1)
+        mean, std = (torch.as_tensor(a[N_ROTATION:], dtype=root.dtype, device=root.device)
+                     for a in (self.mean, self.std))
+        return (placed - mean[:, None]) / std[:, None]
+
     def to_dict(self) -> dict[str, np.ndarray]:
         """Plain arrays, as stored in checkpoints and the prepared ``.npz``."""
-        return {
+        values = {
             "mean": self.mean,
             "std": self.std,
             "constant": self.constant,
             "std_floor": np.asarray(self.std_floor),
         }
+        if self.root_velocity_std is not None:
+            values["root_velocity_std"] = self.root_velocity_std
+        return values
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> Normalizer:
+        step_std = values.get("root_velocity_std")
         return cls(
             mean=np.asarray(values["mean"], np.float64),
             std=np.asarray(values["std"], np.float64),
             constant=np.asarray(values["constant"], bool),
             std_floor=float(np.asarray(values["std_floor"])),
+            root_velocity_std=None if step_std is None else np.asarray(step_std, np.float64),
         )
 
 
@@ -432,13 +487,45 @@ class WindowSet:
 _WINDOW_FIELDS = ("windows", "styles", "contents", "clips")
 
 
+QUATERNION_SIGNS = ("continuous", "as_is")
+
+
+def continuous_quaternion_signs(features: np.ndarray) -> np.ndarray:
+    """Choose each quaternion's sign (q and -q are one rotation) in windows ``[..., T, 128|132]``.
+
+    Per window and joint: every frame on the same hemisphere as the previous one, then the
+    whole track flipped if its mean ``w`` is negative. The reference keeps the signs its Euler
+    conversion gives (0-18 flips per clip, B17); a flip is a jump of up to 2 in every channel
+    that the denoiser's temporal filters would smear into garbage rotations, and it makes the
+    channel statistics bimodal (root ``w``: std 0.55 as is). Rotations are unchanged.
+    """
+    features = np.array(features, dtype=np.float64)
+    quats = features[..., :N_ROTATION].reshape(*features.shape[:-1], N_ROTATION // 4, 4)
+    agree = np.einsum("...tjk,...tjk->...tj", quats[..., 1:, :, :], quats[..., :-1, :, :]) >= 0
+    flips = np.where(agree, 1.0, -1.0)
+    signs = np.concatenate([np.ones_like(flips[..., :1, :]), np.cumprod(flips, axis=-2)], axis=-2)
+    quats = quats * signs[..., None]
+    quats *= np.where(quats[..., 0].sum(axis=-2, keepdims=True) < 0, -1.0, 1.0)[..., None]
+    features[..., :N_ROTATION] = quats.reshape(*features.shape[:-1], N_ROTATION)
+    return features
+
+
 def window_clips(
-    clips: Sequence[np.ndarray], styles: np.ndarray, contents: np.ndarray, indices: np.ndarray
+    clips: Sequence[np.ndarray], styles: np.ndarray, contents: np.ndarray, indices: np.ndarray,
+    quaternion_signs: str = "continuous",
 ) -> WindowSet:
-    """Windows of the clips ``indices`` (each ``[T_i, 132]``), labelled by their clip."""
+    """Windows of the clips ``indices`` (each ``[T_i, 132]``), labelled by their clip.
+
+    ``quaternion_signs="continuous"`` applies ``continuous_quaternion_signs`` to each window;
+    ``"as_is"`` keeps the reference's signs.
+    """
+    if quaternion_signs not in QUATERNION_SIGNS:
+        raise DataError(f"quaternion_signs={quaternion_signs!r}; expected one of {QUATERNION_SIGNS}")
     parts = [make_windows(clips[i]) for i in indices]
     owner = np.repeat(np.asarray(indices, np.int64), [len(p) for p in parts])
     windows = np.concatenate(parts) if parts else np.zeros((0, WINDOW, N_FEATURES))
+    if quaternion_signs == "continuous":
+        windows = continuous_quaternion_signs(windows)
     return WindowSet(windows, styles[owner], contents[owner], owner)
 
 
@@ -500,7 +587,7 @@ def forever(loader: torch.utils.data.DataLoader) -> Iterator[Any]:
 # ----------------------------------------------------------------------------------------------
 # Preparing, caching and loading
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: windows with continuous quaternion signs
 _HOW_TO_GET_DATA = (
     "Get the 56-file public subset with `python data_scripts/get_xia.py --dest DIR` (the same as "
     "`python -m smlib.download --dest DIR`) and set SMLIB_DATA=DIR; for the full release add "
@@ -523,6 +610,7 @@ class PreparedData:
     split_rule: str
     data_hash: str  # sha256 over the sorted input file names and bytes
     source: str = ""  # name of the folder / zip it came from
+    quaternion_signs: str = "continuous"  # how the windows' quaternion signs were chosen
     format_version: int = FORMAT_VERSION
 
     @classmethod
@@ -535,8 +623,13 @@ class PreparedData:
         std_floor: float = DEFAULT_STD_FLOOR,
         data_hash: str = "",
         source: str = "",
+        quaternion_signs: str = "continuous",
     ) -> PreparedData:
-        """Split, window and normalise whole clips ``[T_i, 132]`` named ``style_index_take``."""
+        """Split, window and normalise whole clips ``[T_i, 132]`` named ``style_index_take``.
+
+        ``clips`` keep the reference features exactly; the windows get continuous quaternion
+        signs unless ``quaternion_signs="as_is"`` (see ``continuous_quaternion_signs``).
+        """
         if len(names) != len(clips):
             raise DataError(f"{len(names)} names for {len(clips)} clips")
         stems = [Path(n).stem for n in names]
@@ -562,13 +655,13 @@ class PreparedData:
         styles = np.array([p.style_label for p in parsed], np.int64)
         contents = np.array([p.content_label for p in parsed], np.int64)
         is_held = np.array([s in held for s in stems])
-        train = window_clips(clips, styles, contents, np.flatnonzero(~is_held))
-        heldout = window_clips(clips, styles, contents, np.flatnonzero(is_held))
+        train = window_clips(clips, styles, contents, np.flatnonzero(~is_held), quaternion_signs)
+        heldout = window_clips(clips, styles, contents, np.flatnonzero(is_held), quaternion_signs)
         normalizer = Normalizer.fit(train.windows, std_floor)
         return cls(
             clip_names=stems, clips=clips, clip_styles=styles, clip_contents=contents,
             clip_heldout=is_held, train=train, heldout=heldout, normalizer=normalizer,
-            split_rule=rule, data_hash=data_hash, source=source,
+            split_rule=rule, data_hash=data_hash, source=source, quaternion_signs=quaternion_signs,
         )
 
     def __repr__(self) -> str:
@@ -613,6 +706,7 @@ class PreparedData:
             "data_hash": np.asarray(self.data_hash),
             "split_rule": np.asarray(self.split_rule),
             "source": np.asarray(self.source),
+            "quaternion_signs": np.asarray(self.quaternion_signs),
             "clip_names": np.asarray(self.clip_names),
             "clip_lengths": np.array([len(c) for c in self.clips], np.int64),
             "clip_features": np.concatenate(self.clips),
@@ -652,7 +746,8 @@ class PreparedData:
                 split: WindowSet(*(arrays[f"{split}_{k}"] for k in _WINDOW_FIELDS))
                 for split in ("train", "heldout")
             }
-            stats = {k: arrays[f"normalizer_{k}"] for k in ("mean", "std", "constant", "std_floor")}
+            stats = {k: arrays[f"normalizer_{k}"] for k in ("mean", "std", "constant", "std_floor",
+                                                           "root_velocity_std")}
             clips = np.split(arrays["clip_features"], np.cumsum(arrays["clip_lengths"])[:-1])
             return cls(
                 clip_names=[str(n) for n in arrays["clip_names"]], clips=clips,
@@ -660,7 +755,8 @@ class PreparedData:
                 clip_heldout=arrays["clip_heldout"].astype(bool), train=sets["train"],
                 heldout=sets["heldout"], normalizer=Normalizer.from_dict(stats),
                 split_rule=str(arrays["split_rule"]), data_hash=str(arrays["data_hash"]),
-                source=str(arrays["source"]), format_version=version,
+                source=str(arrays["source"]), quaternion_signs=str(arrays["quaternion_signs"]),
+                format_version=version,
             )
         except KeyError as error:
             raise DataError(f"{path}: prepared .npz lacks the array {error}") from None
@@ -753,6 +849,7 @@ def prepare(
     *,
     split: str = "auto",
     std_floor: float = DEFAULT_STD_FLOOR,
+    quaternion_signs: str = "continuous",
 ) -> PreparedData:
     """Build ``PreparedData`` from a BVH folder, ``mocap_xia.zip`` or an existing ``.npz``.
 
@@ -765,7 +862,8 @@ def prepare(
     else:
         names, clips, digest = _read_features(src, progress)
         data = PreparedData.from_clips(
-            names, clips, split=split, std_floor=std_floor, data_hash=digest, source=src.name
+            names, clips, split=split, std_floor=std_floor, data_hash=digest, source=src.name,
+            quaternion_signs=quaternion_signs,
         )
     if out is not None:
         data.save(out)
@@ -777,6 +875,7 @@ def load_dataset(
     *,
     split: str = "auto",
     std_floor: float = DEFAULT_STD_FLOOR,
+    quaternion_signs: str = "continuous",
     progress: bool = True,
     cache_dir: str | os.PathLike | None = None,
 ) -> PreparedData:
@@ -791,9 +890,12 @@ def load_dataset(
         return PreparedData.load(src)
     if split not in SPLIT_RULES:
         raise DataError(f"unknown split rule {split!r}; expected one of {', '.join(SPLIT_RULES)}")
+    if quaternion_signs not in QUATERNION_SIGNS:
+        raise DataError(f"quaternion_signs={quaternion_signs!r}; expected one of {QUATERNION_SIGNS}")
     digest = data_hash(src)
     folder = Path(cache_dir) if cache_dir is not None else config.DEFAULT_CACHE / "prepared"
-    cached = folder / f"{digest[:20]}-{split}-floor{std_floor:g}-v{FORMAT_VERSION}.npz"
+    signs = "" if quaternion_signs == "continuous" else f"-{quaternion_signs}"
+    cached = folder / f"{digest[:20]}-{split}-floor{std_floor:g}{signs}-v{FORMAT_VERSION}.npz"
     if cached.exists():
         try:
             data = PreparedData.load(cached)
@@ -801,7 +903,8 @@ def load_dataset(
                 return data
         except DataError:
             pass  # stale or damaged cache: rebuild it
-    return prepare(src, cached, progress, split=split, std_floor=std_floor)
+    return prepare(src, cached, progress, split=split, std_floor=std_floor,
+                   quaternion_signs=quaternion_signs)
 
 
 def ensure_xia(dest: str | os.PathLike | None = None) -> Path:

@@ -49,7 +49,7 @@ from smlib.postprocess import foot_skating
 from smlib.sampling import decode
 from smlib.train import check_data
 
-CLASSIFIERS_FORMAT = 1
+CLASSIFIERS_FORMAT = 2  # 2: trained on windows with continuous quaternion signs
 FPS = 30.0
 #: Training steps per classifier. On the 56-file data (191 training, 84 held-out windows) 200
 #: steps reach 97% held-out content and 85% style accuracy (mean of 3 seeds) in ~20 s of one CPU
@@ -198,6 +198,43 @@ def real_floor(train_feats: Any, heldout_feats: Any, n: int, seed: int = 0, repe
         raise EvaluationError(f"real floor at n={n} needs 2 <= n <= {len(train)} (the training windows)")
     rng = np.random.default_rng(seed)
     values = [metric(train[rng.choice(len(train), n, replace=False)], heldout) for _ in range(repeats)]
+    return float(np.mean(values)), float(np.std(values))
+
+
+def label_matched_indices(train_styles: np.ndarray, train_contents: np.ndarray, styles: np.ndarray,
+                          contents: np.ndarray, seed: int = 0) -> np.ndarray:
+    """Indices of training windows with the labels ``(styles[i], contents[i])``, one per label.
+
+    Drawn without replacement within each (style, content) pair while the pair has enough
+    windows. A pair with no training windows (the 56-file split holds 8 such pairs out) falls
+    back to windows of the same content.
+    """
+    train_styles, train_contents = np.asarray(train_styles), np.asarray(train_contents)
+    styles, contents = np.asarray(styles), np.asarray(contents)
+    rng, picks = np.random.default_rng(seed), np.empty(len(styles), np.int64)
+    for s, c in sorted(set(zip(styles.tolist(), contents.tolist()))):
+        want = np.flatnonzero((styles == s) & (contents == c))
+        pool = np.flatnonzero((train_styles == s) & (train_contents == c))
+        if len(pool) == 0:
+            pool = np.flatnonzero(train_contents == c)
+        if len(pool) == 0:
+            raise EvaluationError(f"no training window of content {c}: cannot match the label pair ({s}, {c})")
+        picks[want] = rng.choice(pool, len(want), replace=len(pool) < len(want))
+    return picks
+
+
+def matched_real_floor(train_feats: Any, heldout_feats: Any, train_labels: tuple[np.ndarray, np.ndarray],
+                       heldout_labels: tuple[np.ndarray, np.ndarray], seed: int = 0, repeats: int = 5,
+                       metric: Callable[[np.ndarray, np.ndarray], float] = fid) -> tuple[float, float]:
+    """``real_floor`` with training windows drawn to the held-out labels (``label_matched_indices``).
+
+    Random training windows follow the training label mix (on the 56-file split: more walks
+    than the held-out set), which inflates the plain floor; a generated set with the held-out
+    labels should be compared with this one. Mean and std over ``repeats`` draws.
+    """
+    train, heldout = _check_pair(train_feats, heldout_feats)
+    values = [metric(train[label_matched_indices(*train_labels, *heldout_labels, seed=seed + r)], heldout)
+              for r in range(repeats)]
     return float(np.mean(values)), float(np.std(values))
 
 
@@ -441,7 +478,8 @@ def resolve_classifiers(data: PreparedData, classifiers: Classifiers | str | Pat
     elif run_dir is not None and (Path(run_dir) / "classifiers.pt").is_file():
         path = Path(run_dir) / "classifiers.pt"
     else:
-        path = DEFAULT_CACHE / "classifiers" / f"{data.data_hash[:16] or 'nohash'}-{steps}-{seed}.pt"
+        signs = "" if data.quaternion_signs == "continuous" else f"-{data.quaternion_signs}"
+        path = DEFAULT_CACHE / "classifiers" / f"{data.data_hash[:16] or 'nohash'}{signs}-{steps}-{seed}-v{CLASSIFIERS_FORMAT}.pt"
     if path.is_file():
         return load_classifiers(path, data)
     say(f"no classifiers for this data at {path}; training them ({steps} steps each, seed {seed})")
@@ -569,10 +607,15 @@ def nearest_distances(query: torch.Tensor, bank: torch.Tensor) -> np.ndarray:
 
 
 def _scores(prefix: str, generated: np.ndarray, heldout: np.ndarray, train: np.ndarray, n_boot: int,
-            seed: int) -> dict[str, Any]:
-    """FID and KID of generated vs held-out features, with 95% intervals and the real floors."""
+            seed: int, labels: tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+            ) -> dict[str, Any]:
+    """FID and KID of generated vs held-out features, with 95% intervals and the real floors.
+
+    ``labels``: (train styles, contents) and (held-out styles, contents), for the matched floor.
+    """
     n = min(len(generated), len(train))
     floor, floor_std = real_floor(train, heldout, n, seed=seed)
+    matched, matched_std = matched_real_floor(train, heldout, *labels, seed=seed)
     kid_floor, _ = real_floor(train, heldout, n, seed=seed, metric=kernel_inception_distance)
     value = fid(generated, heldout)
     return {
@@ -582,6 +625,8 @@ def _scores(prefix: str, generated: np.ndarray, heldout: np.ndarray, train: np.n
         f"{prefix}fid_real_floor_std": floor_std,
         f"{prefix}fid_real_floor_n": n,
         f"{prefix}fid_over_floor": value / floor if floor > 0 else float("nan"),
+        f"{prefix}fid_real_floor_matched": matched,
+        f"{prefix}fid_real_floor_matched_std": matched_std,
         f"{prefix}kid": kernel_inception_distance(generated, heldout),
         f"{prefix}kid_ci95": bootstrap_ci(kernel_inception_distance, generated, heldout, n_boot, seed=seed),
         f"{prefix}kid_real_floor": kid_floor,
@@ -618,7 +663,9 @@ def evaluate_model(run: Any, data: PreparedData, classifiers: Classifiers | str 
     real held-out clips:
 
     - ``fid`` (content-classifier features, Eq. 13), ``style_fid``, ``kid``, ``style_kid``, each
-      with a bootstrap 95% interval and the real floor at the same count (``*_real_floor``);
+      with a bootstrap 95% interval and the real floor at the same count (``*_real_floor``:
+      random training windows; ``*_real_floor_matched``: training windows with the held-out
+      labels, the fairer floor for generated sets with those labels);
     - ``content_accuracy`` / ``style_accuracy`` of the generated clips w.r.t. their labels;
     - ``diversity`` (mean pairwise content-feature distance) and ``multimodality`` (the same
       within each (style, content) condition);
@@ -673,8 +720,9 @@ def evaluate_model(run: Any, data: PreparedData, classifiers: Classifiers | str 
         "classifier_heldout_content_accuracy": classifiers.report.get("heldout_content_accuracy"),
         "classifier_heldout_style_accuracy": classifiers.report.get("heldout_style_accuracy"),
     }
-    metrics |= _scores("", gen_content, real_content, train_content, n_boot, seed)
-    metrics |= _scores("style_", gen_style, real_style, train_style, n_boot, seed)
+    labels = ((train.styles, train.contents), (real.styles, real.contents))
+    metrics |= _scores("", gen_content, real_content, train_content, n_boot, seed, labels)
+    metrics |= _scores("style_", gen_style, real_style, train_style, n_boot, seed, labels)
     marks["scores"] = time.perf_counter()
     metrics |= {
         "content_accuracy": _accuracy(gen_pred[0], contents), "style_accuracy": _accuracy(gen_pred[1], styles),

@@ -60,10 +60,20 @@ def foot_contact_loss(logits: Tensor, contacts: Tensor, kind: str = "bce") -> Te
     raise SmlibError(f"foot_contact_loss kind={kind!r}; expected 'bce' or 'mse'")
 
 
-def root_loss(pred: Tensor, target: Tensor) -> Tensor:
-    """Eq. 6: ``mean ||r - r_hat||^2`` between the root head and the normalised clean root ``[B, 4, T]``."""
+def root_loss(pred: Tensor, target: Tensor, velocity: Tensor | None = None,
+              target_velocity: Tensor | None = None) -> Tensor:
+    """Eq. 6: ``mean ||r - r_hat||^2`` between the root head and the normalised clean root ``[B, 4, T]``.
+
+    Given the head's per-frame steps ``velocity [B, 4, T-1]`` and the true ones
+    (``Normalizer.root_velocity``), their mean squared error is added: the steps are what
+    makes the decoded trajectory smooth (``Normalizer.integrate_root``).
+    """
     _same_shape(pred, target, "root_loss")
-    return (pred - target).square().mean()
+    loss = (pred - target).square().mean()
+    if velocity is not None:
+        _same_shape(velocity, target_velocity, "root_loss (velocity)")
+        loss = loss + (velocity - target_velocity).square().mean()
+    return loss
 
 
 def velocity_loss(x0_hat: Tensor, target: Tensor | None = None) -> Tensor:

@@ -69,6 +69,8 @@ class ModelConfig:
     time_dim: int = 128  # sinusoidal timestep features
     cond_dim: int = 256  # width of the time + style + content conditioning vector
     head_width: int = 32  # hidden width of the root and contact heads
+    skip_kernel: int = 9  # taps of the per-channel temporal filter on x_t (1 = a plain gain)
+    root_velocity: bool = True  # the root head also predicts per-frame root steps
     norm_groups: int = 8
     dropout: float = 0.0
     disc_width: int = 32
@@ -93,6 +95,8 @@ class ModelConfig:
             if (self.width * self.width_mult[level]) % self.n_heads:
                 raise SmlibError(f"level {level} width {self.width * self.width_mult[level]} "
                                  f"not divisible by n_heads={self.n_heads}")
+        if self.skip_kernel < 1 or self.skip_kernel % 2 == 0:
+            raise SmlibError(f"ModelConfig.skip_kernel={self.skip_kernel}; expected an odd number >= 1")
         if self.time_dim % 2:
             raise SmlibError(f"ModelConfig.time_dim={self.time_dim}; expected an even number")
 
@@ -111,7 +115,7 @@ class ModelConfig:
 
     @classmethod
     def preset(cls, name: str, baseline: str | None = None, **overrides) -> "ModelConfig":
-        """``"cpu"``: 0.79M parameters, fast on a laptop; ``"gpu"``: 19.8M, the reference's scale.
+        """``"cpu"``: 1.38M parameters, fast on a laptop; ``"gpu"``: 20.2M, the reference's scale.
 
         ``baseline="findlay"`` gives the simpler network of the Findlay et al. (2022) comparison:
         no heads and no self-attention. Keyword overrides (``n_channels=...``) are applied last.
@@ -239,7 +243,10 @@ class Denoiser(nn.Module):
 
     - ``self.prediction`` (``"eps" | "x0" | "v"``): ``[B, C, T]``, the diffusion target;
     - ``"root"``: ``[B, 4, T]``, normalised clean root x, y, z, yaw (absent if not multitask);
-    - ``"contacts"``: ``[B, 4, T]``, foot-contact logits (absent if not multitask).
+    - ``"contacts"``: ``[B, 4, T]``, foot-contact logits (absent if not multitask);
+    - ``"root_velocity"``: ``[B, 4, T - 1]``, the root's per-frame steps in units of the
+      normaliser's ``root_velocity_std`` (if ``cfg.root_velocity``; see
+      ``Normalizer.integrate_root``, which turns root and steps into a smooth trajectory).
 
     ``style`` / ``content`` may be None, meaning the null label (unconditional).
     """
@@ -276,12 +283,15 @@ class Denoiser(nn.Module):
             c_prev = w
         self.out_norm = _group_norm(widths[0], cfg.norm_groups)
         self.prediction_head = _zero(nn.Conv1d(widths[0], cfg.n_channels, 3, padding=1))
-        # The target is x_t times a step-dependent gain plus a smooth correction (for eps:
-        # (x_t - sqrt(abar) x0) / sqrt(1 - abar)). A learned per-channel gain on x_t carries the
-        # full-rank part past the narrow trunk, like the c_skip of Karras et al. (2022).
-        self.input_gain = _zero(nn.Linear(cfg.cond_dim, cfg.n_channels))
+        # Denoising C = 104 independent channels is full-rank work that a 32-wide trunk cannot
+        # carry. A per-channel temporal filter on x_t, its taps set by the step and labels, does
+        # the linear part (at t ~ 0 the identity, at larger t a Wiener-like smoother of each
+        # channel); the trunk adds the structured correction. With one tap it is a per-channel
+        # gain, like the c_skip of Karras et al. (2022).
+        self.input_filter = _zero(nn.Linear(cfg.cond_dim, cfg.n_channels * cfg.skip_kernel))
         if cfg.multitask:
-            self.root_head = _head(widths[0], cfg.head_width, ROOT_CHANNELS)
+            root_outputs = ROOT_CHANNELS * (2 if cfg.root_velocity else 1)
+            self.root_head = _head(widths[0], cfg.head_width, root_outputs)
             self.contact_head = _head(widths[0], cfg.head_width, CONTACT_CHANNELS)
 
     def condition(self, t: Tensor, style: Tensor | None, content: Tensor | None) -> Tensor:
@@ -320,11 +330,24 @@ class Denoiser(nn.Module):
             h = stage(torch.cat([h, skip], dim=1), cond)
         h = F.silu(self.out_norm(h))
 
-        out = {self.prediction: self.prediction_head(h) + self.input_gain(cond)[:, :, None] * x_padded}
+        out = {self.prediction: self.prediction_head(h) + self.filter_input(x_padded, cond)}
         if self.cfg.multitask:
-            out["root"] = self.root_head(h)
+            root = self.root_head(h)
+            out["root"] = root[:, :ROOT_CHANNELS]
             out["contacts"] = self.contact_head(h)
+            if self.cfg.root_velocity:  # frame t holds the step from t - 1 to t
+                out["root_velocity"] = root[:, ROOT_CHANNELS:, 1:T]
         return {key: value[..., :T] for key, value in out.items()}
+
+
+    def filter_input(self, x: Tensor, cond: Tensor) -> Tensor:
+        """The skip path: each channel of ``x [B, C, T]`` filtered in time by its own taps from ``cond``."""
+        k = self.cfg.skip_kernel
+        taps = self.input_filter(cond).view(len(x), x.shape[1], 1, k)  # [B, C, 1, k]
+        if k == 1:
+            return taps[..., 0] * x
+        frames = F.pad(x, (k // 2, k // 2), mode="replicate").unfold(-1, k, 1)  # [B, C, T, k]
+        return (frames * taps).sum(-1)
 
 
 class Discriminator(nn.Module):

@@ -96,6 +96,8 @@ def decode(run: Run, result: SampleResult) -> np.ndarray:
     n_rot = len(run.normalizer.active)
     if run.config.model.multitask:
         rot, root, contacts = x0, result.heads["root"].double(), result.heads["contacts"].double()
+        if "root_velocity" in result.heads:  # a smooth path, placed where the root head says
+            root = run.normalizer.integrate_root(root, result.heads["root_velocity"].double())
     else:  # the baselines diffuse the root with the rotations (root last) and predict no contacts
         rot, root, contacts = x0[:, :n_rot], x0[:, n_rot:], None
     features = run.normalizer.merge(rot, root, contacts)  # contacts are logits: 1 where > 0

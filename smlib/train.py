@@ -58,7 +58,7 @@ from smlib.errors import CheckpointError, DataError, SmlibError
 from smlib.losses import LossWeights
 from smlib.models import FINDLAY_NETWORK, Denoiser, Discriminator, ModelConfig
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: input filter, root-velocity head, sign-continuous windows
 CHECKPOINT_NAME = "checkpoint.pt"
 PRESETS = ("cpu", "gpu")
 BASELINES = ("ddpm", "findlay")
@@ -338,7 +338,8 @@ def loss_terms(parts: _Parts, batch: dict[str, torch.Tensor], generator: torch.G
 
     terms = {"noise": losses.noise_loss(pred, _target(parts.diffusion, core.prediction, x0, noise, t))}
     if "root" in names:
-        terms["root"] = losses.root_loss(out["root"], root)
+        steps = (out["root_velocity"], parts.normalizer.root_velocity(root)) if "root_velocity" in out else ()
+        terms["root"] = losses.root_loss(out["root"], root, *steps)
     if "foot" in names:
         terms["foot"] = losses.foot_contact_loss(out["contacts"], contacts, kind=cfg.losses.foot_kind)
     # Eqs. 9-10 on x0_hat (B1 fixed). Eq. 8 amplifies eps errors by 1/sqrt(alpha_bar_t) (~160
@@ -805,14 +806,18 @@ class Run:
     path: Path
 
     def features(self, x0: torch.Tensor, root: torch.Tensor | None = None,
-                 contacts: torch.Tensor | None = None) -> torch.Tensor:
+                 contacts: torch.Tensor | None = None, root_velocity: torch.Tensor | None = None
+                 ) -> torch.Tensor:
         """Raw features ``[B, T, 132]`` of a sample: ``x0 [B, D, T]`` the diffused channels, and
-        for a multi-task model its ``root [B,4,T]`` and ``contacts [B,4,T]`` (logits) heads.
+        for a multi-task model its ``root [B,4,T]`` and ``contacts [B,4,T]`` (logits) heads, and
+        ``root_velocity [B,4,T-1]`` if it has one (the root is then ``Normalizer.integrate_root``).
         A model without heads carries the root in ``x0``'s last 4 channels (no contacts: 0)."""
         if not self.config.model.multitask:
             x0, root = x0[:, :-4], x0[:, -4:]
         elif root is None:
             raise SmlibError("a multi-task model's root comes from its root head: pass root=")
+        elif root_velocity is not None:
+            root = self.normalizer.integrate_root(root, root_velocity)
         return self.normalizer.merge(x0, root, contacts)
 
 

@@ -304,6 +304,33 @@ def test_normalizer_dict_round_trip(windows):
         assert np.array_equal(again.to_dict()[key], value)
 
 
+def test_root_velocity_integrates_back_to_the_root(windows):
+    """Steps of a true root, integrated and placed by that root, give the root again (yaw wrap too)."""
+    wrapped = windows.copy()
+    wrapped[..., 127] = D._wrap_angle(wrapped[:, :1, 127] + np.linspace(0, 9, wrapped.shape[1]))  # crosses +-pi
+    norm = D.Normalizer.fit(wrapped)
+    root = torch.from_numpy(norm.normalize(wrapped[..., :128].transpose(0, 2, 1)))[:, 124:]
+    steps = norm.root_velocity(root)
+    assert steps.shape == (len(root), 4, root.shape[-1] - 1)
+    raw_steps = np.diff(wrapped[..., 124:128], axis=1)
+    assert np.abs(raw_steps[..., 3]).max() > np.pi  # the raw yaw jumps at the wrap ...
+    assert (steps[:, 3].abs() * norm.root_velocity_std[3]).max() < 0.5  # ... its steps do not
+    assert torch.allclose(norm.integrate_root(root, steps), root, atol=1e-9)
+
+
+def test_integrate_root_is_smooth_where_the_root_head_is_not():
+    """Per-frame noise on the placed root does not reach the trajectory: only its mean does."""
+    rng = np.random.default_rng(0)
+    norm = D.Normalizer(np.zeros(128), np.ones(128), np.zeros(128, bool), root_velocity_std=np.ones(4))
+    steps = torch.full((1, 4, 9), 0.1, dtype=torch.float64)
+    noisy = torch.from_numpy(rng.normal(size=(1, 4, 10)))
+    path = norm.integrate_root(noisy, steps)
+    assert torch.allclose(path.diff(dim=-1)[:, :3], steps[:, :3])
+    assert torch.allclose(path[:, :3].mean(-1), noisy[:, :3].mean(-1))
+    with pytest.raises(DataError, match="root_velocity_std"):
+        D.Normalizer(np.zeros(128), np.ones(128), np.zeros(128, bool)).root_velocity(noisy)
+
+
 # ---------------------------------------------------------------------- dataset and loader
 
 
@@ -493,6 +520,41 @@ def test_the_public_subset(xia, bvh_dir):
     assert constant[:124].sum() == 20 and not constant[124:].any()
     assert (np.flatnonzero(constant)[::4] // 4).tolist() == [16, 22, 23, 29, 30]
     assert len(xia.normalizer.active) == 104
+
+
+def test_windows_have_continuous_quaternion_signs(xia):
+    """Same rotations as the reference windows, no hemisphere jumps, and mean w >= 0 per track."""
+    as_is = np.concatenate([D.make_windows(xia.clips[i]) for i in np.flatnonzero(~xia.clip_heldout)])
+    q = xia.train.windows[..., :124].reshape(*as_is.shape[:2], 31, 4)
+    q_ref = as_is[..., :124].reshape(q.shape)
+    assert np.allclose(np.abs((q * q_ref).sum(-1)), 1.0, atol=1e-12)  # q = +-q_ref
+    assert np.array_equal(xia.train.windows[..., 124:], as_is[..., 124:])
+    assert ((q[:, 1:] * q[:, :-1]).sum(-1) >= 0).all()
+    assert (q[..., 0].sum(1) >= 0).all()
+    flips_before = ((q_ref[:, 1:] * q_ref[:, :-1]).sum(-1) < 0).sum()
+    assert flips_before > 0  # the reference signs do jump on this data
+    assert xia.normalizer.std[0] < 0.2 < np.std(as_is[..., 0])  # root w is no longer bimodal
+
+
+def test_as_is_signs_keep_the_reference_windows(bvh_dir, tmp_path):
+    data = D.load_dataset(bvh_dir, quaternion_signs="as_is", progress=False, cache_dir=tmp_path)
+    assert data.quaternion_signs == "as_is"
+    held = np.flatnonzero(data.clip_heldout)
+    assert np.array_equal(data.heldout.windows, np.concatenate([D.make_windows(data.clips[i]) for i in held]))
+    assert D.PreparedData.load(next(tmp_path.glob("*-as_is-*.npz"))).quaternion_signs == "as_is"
+    with pytest.raises(DataError, match="quaternion_signs"):
+        D.load_dataset(bvh_dir, quaternion_signs="canonical", cache_dir=tmp_path)
+
+
+def test_continuous_signs_on_a_synthetic_flip():
+    clip = synthetic_clip(40, 0)
+    windows = D.make_windows(clip)
+    flipped = windows.copy()
+    flipped[:, 5:17, 4:8] *= -1  # joint 1 jumps to the other hemisphere and back
+    flipped[:, :, 8:12] *= -1  # joint 2 is on the negative hemisphere throughout
+    fixed = D.continuous_quaternion_signs(flipped)
+    expected = D.continuous_quaternion_signs(windows)
+    assert np.allclose(fixed, expected)
 
 
 def test_cli_prepare_prints_the_counts(small_folder, tmp_path, capsys):

@@ -117,6 +117,31 @@ def test_kid_is_unbiased_on_samples_of_one_distribution():
     assert shifted > mean + 10 * np.std(same)
 
 
+def test_label_matched_indices_follow_the_requested_labels():
+    train_s, train_c = np.array([0, 0, 1, 1, 1, 2]), np.array([0, 1, 0, 0, 1, 1])
+    styles, contents = np.array([1, 1, 0, 2, 2]), np.array([0, 0, 1, 0, 1])
+    picks = E.label_matched_indices(train_s, train_c, styles, contents, seed=0)
+    assert picks.shape == (5,)
+    assert (train_s[picks[:3]] == styles[:3]).all() and (train_c[picks] == contents).all()
+    assert len(set(picks[:2])) == 2  # drawn without replacement inside a pair that has two windows
+    assert train_c[picks[3]] == 0  # pair (2, 0) has no training window: same content instead
+    with pytest.raises(SmlibError, match="content 5"):
+        E.label_matched_indices(train_s, train_c, np.array([0]), np.array([5]))
+
+
+def test_matched_floor_is_lower_when_the_mixes_differ():
+    """Two well-separated classes; training is 90% class 0, held-out 50/50: matching lowers the floor."""
+    rng = np.random.default_rng(0)
+    def draw(labels):
+        return rng.normal(size=(len(labels), 4)) + 4.0 * labels[:, None]
+    train_labels = (np.zeros(400, int), (np.arange(400) % 10 == 0).astype(int))
+    held_labels = (np.zeros(100, int), np.arange(100) % 2)
+    train, held = draw(train_labels[1]), draw(held_labels[1])
+    plain, _ = E.real_floor(train, held, 100, seed=0)
+    matched, _ = E.matched_real_floor(train, held, train_labels, held_labels, seed=0)
+    assert matched < 0.5 * plain
+
+
 def test_fid_small_sample_bias_and_the_real_floor():
     rng = np.random.default_rng(7)
     pool, heldout = rng.normal(size=(400, 32)), rng.normal(size=(400, 32))

@@ -39,6 +39,8 @@ def test_hand_computed_values():
     pred, target = torch.tensor([[[1.0, 2.0], [0.0, -1.0]]]), torch.zeros(1, 2, 2)
     assert noise_loss(pred, target).item() == pytest.approx((1 + 4 + 0 + 1) / 4)
     assert root_loss(pred, target).item() == pytest.approx(1.5)
+    steps = torch.zeros(2, 4, 3)
+    assert root_loss(pred, target, steps + 2.0, steps).item() == pytest.approx(1.5 + 4.0)
     x = torch.tensor([[[0.0, 1.0, 3.0, 6.0]]])  # velocities 1, 2, 3; accelerations 1, 1
     assert velocity_loss(x).item() == pytest.approx((1 + 4 + 9) / 3)
     assert acceleration_loss(x).item() == pytest.approx(1.0)

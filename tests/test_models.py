@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -53,10 +54,12 @@ def test_cpu_preset_outputs_every_head_with_the_right_shape(prediction):
     model = Denoiser(cfg)
     assert model.prediction == prediction
     out = model(*batch(cfg))
-    assert set(out) == {prediction, "root", "contacts"}
+    assert set(out) == {prediction, "root", "contacts", "root_velocity"}
     assert out[prediction].shape == (B, C, T)
     assert out["root"].shape == (B, 4, T)
     assert out["contacts"].shape == (B, 4, T)
+    assert out["root_velocity"].shape == (B, 4, T - 1)
+    assert "root_velocity" not in Denoiser(dataclasses.replace(cfg, root_velocity=False))(*batch(cfg))
 
 
 def test_heads_start_at_zero():
@@ -187,14 +190,36 @@ def test_the_network_can_fit_a_batch():
     assert losses[-1] < 0.15 * losses[0], losses[::10]
 
 
-def test_input_gain_lets_the_model_output_its_input():
-    """The learned gain on x_t passes all C channels even though the trunk is narrower than C."""
+def test_input_filter_lets_the_model_output_its_input():
+    """A centred unit tap passes all C channels even though the trunk is narrower than C."""
     cfg = tiny(n_channels=40, width=8, width_mult=(1, 2), attention_levels=(), prediction="x0")
     model = Denoiser(cfg)
     with torch.no_grad():
-        model.input_gain.bias.fill_(1.0)
+        model.input_filter.bias.view(cfg.n_channels, cfg.skip_kernel)[:, cfg.skip_kernel // 2] = 1.0
     x, t, s, c = batch(cfg)
     assert torch.allclose(model(x, t, s, c)["x0"], x)
+
+
+@pytest.mark.parametrize("kernel", [1, 5])
+def test_input_filter_is_a_per_channel_convolution(kernel):
+    """The skip path equals torch's grouped conv1d with the same taps (edges replicated)."""
+    cfg = tiny(n_channels=6, skip_kernel=kernel)
+    model = Denoiser(cfg)
+    x, t, s, c = batch(cfg)
+    cond = torch.randn(len(x), cfg.cond_dim)
+    with torch.no_grad():
+        model.input_filter.weight.normal_()
+        got = model.filter_input(x, cond)
+        taps = model.input_filter(cond).view(len(x), cfg.n_channels, kernel)
+        padded = torch.nn.functional.pad(x, (kernel // 2, kernel // 2), mode="replicate")
+        want = torch.cat([torch.nn.functional.conv1d(padded[b:b + 1], taps[b, :, None, :],
+                                                     groups=cfg.n_channels) for b in range(len(x))])
+    assert torch.allclose(got, want, atol=1e-5)
+
+
+def test_even_skip_kernel_is_rejected():
+    with pytest.raises(SmlibError, match="skip_kernel"):
+        ModelConfig(skip_kernel=4)
 
 
 def test_same_seed_same_model():

@@ -346,3 +346,15 @@ def test_ddp_two_ranks_end_identical(npz, tmp_path):
     model = Denoiser(ModelConfig.from_dict(state["config"]["model"]))
     model.load_state_dict(state["model"])
     assert T.parameter_digest(model) == digests[0]
+
+
+def test_the_pretrained_cpu_model_is_the_cpu_preset(monkeypatch):
+    """pretrained/cpu was made by `smlib train --preset cpu`: its config is the preset's, its
+    checkpoint loads, and its normaliser has the root-velocity unit its head needs."""
+    monkeypatch.delenv("SMLIB_FAST", raising=False)
+    folder = Path(__file__).resolve().parents[1] / "pretrained" / "cpu"
+    saved = json.loads((folder / "config.json").read_text())
+    assert saved == T.TrainConfig.preset("cpu").to_dict()
+    run = T.load_run(folder / "checkpoint.pt")
+    assert run.step == saved["max_steps"] and run.normalizer.root_velocity_std is not None
+    assert run.config.to_dict() == saved
