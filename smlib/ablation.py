@@ -350,7 +350,7 @@ class _Columns:
         self.rows = rows
 
     def __call__(self, key: str) -> np.ndarray:
-        return np.array([float(r[key]) for r in self.rows])
+        return np.array([_number(r.get(key)) for r in self.rows])  # absent (older rows): NaN
 
     def mean(self, key: str) -> float:
         return float(np.mean(self(key)))

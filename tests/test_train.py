@@ -255,8 +255,10 @@ def test_load_run_round_trip_and_data_check(xia, small, tmp_path):
     np.testing.assert_array_equal(run.normalizer.mean, small.normalizer.mean)
     out = run.model(torch.zeros(2, 104, 32), torch.tensor([0, 999]), torch.tensor([0, 8]),
                     torch.tensor([1, 6]))
-    assert set(out) == {"eps", "root", "contacts"}
+    assert set(out) == {"eps", "root", "contacts", "root_velocity"}
     assert run.features(out["eps"], out["root"], out["contacts"]).shape == (2, 32, 132)
+    smooth = run.features(out["eps"], out["root"], out["contacts"], out["root_velocity"])
+    assert smooth.shape == (2, 32, 132) and torch.isfinite(smooth).all()
     T.check_data(run, small)
     with pytest.raises(CheckpointError, match="hash"):
         T.check_data(run, dataclasses.replace(small, data_hash="0" * 64))
