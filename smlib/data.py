@@ -402,10 +402,14 @@ class Normalizer:
             return joined.transpose(-1, -2)
         return np.swapaxes(joined, -1, -2)
 
-    def _root_raw(self, root: torch.Tensor) -> torch.Tensor:
-        mean, std = (torch.as_tensor(a[N_ROTATION:], dtype=root.dtype, device=root.device)
+    def _root_stats(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and std ``[4, 1]`` of the root channels, on ``like``'s device and dtype."""
+        return tuple(torch.as_tensor(a[N_ROTATION:, None], dtype=like.dtype, device=like.device)
                      for a in (self.mean, self.std))
-        return root * std[:, None] + mean[:, None]
+
+    def _root_raw(self, root: torch.Tensor) -> torch.Tensor:
+        mean, std = self._root_stats(root)
+        return root * std + mean
 
     def _step_std(self, like: torch.Tensor) -> torch.Tensor:
         if self.root_velocity_std is None:
@@ -436,9 +440,8 @@ class Normalizer:
         offset_yaw = torch.atan2(yaw.sin().mean(-1, keepdim=True), yaw.cos().mean(-1, keepdim=True))
         placed = path + torch.cat([offset[:, :3], offset_yaw], dim=1)
         placed = torch.cat([placed[:, :3], _wrap_angle(placed[:, 3:])], dim=1)
-        mean, std = (torch.as_tensor(a[N_ROTATION:], dtype=root.dtype, device=root.device)
-                     for a in (self.mean, self.std))
-        return (placed - mean[:, None]) / std[:, None]
+        mean, std = self._root_stats(root)
+        return (placed - mean) / std
 
     def to_dict(self) -> dict[str, np.ndarray]:
         """Plain arrays, as stored in checkpoints and the prepared ``.npz``."""
@@ -499,12 +502,10 @@ def continuous_quaternion_signs(features: np.ndarray) -> np.ndarray:
     that the denoiser's temporal filters would smear into garbage rotations, and it makes the
     channel statistics bimodal (root ``w``: std 0.55 as is). Rotations are unchanged.
     """
+    from smlib.postprocess import fix_quaternion_signs  # here: postprocess is the higher layer
+
     features = np.array(features, dtype=np.float64)
-    quats = features[..., :N_ROTATION].reshape(*features.shape[:-1], N_ROTATION // 4, 4)
-    agree = np.einsum("...tjk,...tjk->...tj", quats[..., 1:, :, :], quats[..., :-1, :, :]) >= 0
-    flips = np.where(agree, 1.0, -1.0)
-    signs = np.concatenate([np.ones_like(flips[..., :1, :]), np.cumprod(flips, axis=-2)], axis=-2)
-    quats = quats * signs[..., None]
+    quats = fix_quaternion_signs(features[..., :N_ROTATION].reshape(*features.shape[:-1], N_ROTATION // 4, 4))
     quats *= np.where(quats[..., 0].sum(axis=-2, keepdims=True) < 0, -1.0, 1.0)[..., None]
     features[..., :N_ROTATION] = quats.reshape(*features.shape[:-1], N_ROTATION)
     return features

@@ -92,15 +92,10 @@ def diffused_width(run: Run) -> int:
 
 def decode(run: Run, result: SampleResult) -> np.ndarray:
     """Raw features ``[B, T, 132]`` (numpy float64) from a sampler's result on normalised channels."""
-    x0 = result.x0.double()
-    n_rot = len(run.normalizer.active)
-    if run.config.model.multitask:
-        rot, root, contacts = x0, result.heads["root"].double(), result.heads["contacts"].double()
-        if "root_velocity" in result.heads:  # a smooth path, placed where the root head says
-            root = run.normalizer.integrate_root(root, result.heads["root_velocity"].double())
-    else:  # the baselines diffuse the root with the rotations (root last) and predict no contacts
-        rot, root, contacts = x0[:, :n_rot], x0[:, n_rot:], None
-    features = run.normalizer.merge(rot, root, contacts)  # contacts are logits: 1 where > 0
+    heads = {key: value.double() if isinstance(value, torch.Tensor) else value
+             for key, value in result.heads.items()}
+    features = run.features(result.x0.double(), heads.get("root"), heads.get("contacts"),
+                            heads.get("root_velocity"))  # contacts are logits: 1 where > 0
     return features.cpu().numpy()
 
 
