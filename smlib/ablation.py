@@ -108,10 +108,10 @@ BUDGETS: dict[str, Budget] = {
     # CI and SMLIB_FAST=1: seconds per variant; the numbers only show that the machinery works.
     "quick": Budget("quick", "cpu", max_steps=4, n_samples=16, sampler_steps=4, classifier_steps=20,
                     n_boot=20, batch_size=16, device="cpu"),
-    # The 7-variant study in about 50 minutes on 2 laptop cores. Measured: the full model trains at
-    # ~454 clips/s on 2 cores (median of pretrained/cpu/history.csv), i.e. 0.14 s per batch of 64;
-    # on one core no_disc, ddpm and findlay cost 0.82, 0.77 and 0.93 of a full-model step. So
-    # 3000 steps of all seven take ~46 min, plus ~15 s per evaluation. 168 samples = 2 x 84 held-out labels.
+    # The 7-variant study in about 45 minutes on 2 laptop cores. Measured (committed study): one
+    # variant takes 570-860 s on one thread beside a second process, so two single-thread processes
+    # splitting the variants finish in ~45 min, plus ~15 s per evaluation (the full model alone
+    # trains at ~430 clips/s on 2 threads). 168 samples = 2 x 84 held-out labels.
     "cpu": Budget("cpu", "cpu", max_steps=3000, n_samples=168, sampler_steps=50, n_boot=200, device="cpu"),
     # Reference scale: Table 1's network and batch, the preset's 200k steps, 768 full-chain
     # DDPM samples per model as in the reference evaluation.

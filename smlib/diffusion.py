@@ -38,7 +38,8 @@ NULL_STYLE, NULL_CONTENT = 8, 6
 
 #: Default clamp of the predicted x_0 while sampling. The reference clamps to [-1, 1] on z-scored
 #: data, which truncates about 20% of real rotation values (bug B3), so it is not the default.
-#: Measured on the pretrained cpu model (x0 prediction, 84 held-out-matched samples, DDIM-50):
+#: Measured on the first pretrained cpu model (x0 prediction, before the input filter; 84
+#: held-out-matched samples, DDIM-50):
 #: content FID 2.66 without a clamp, 2.66 at +-5, 2.67 at +-3, 2.73 at the per-channel training
 #: range, 16.5 at the reference's +-1. A 500-step eps model gave 24.7 unclamped and 20.5 at
 #: +-5: clamping at +-5 sigma costs nothing measurable and guards eps models against blow-ups.

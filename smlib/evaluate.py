@@ -580,6 +580,16 @@ def jitter(positions: np.ndarray, fps: float = FPS) -> float:
     return float(np.abs(np.diff(positions, n=2, axis=1)).mean() * fps**2)
 
 
+def root_speed(raw: np.ndarray, fps: float = FPS) -> float:
+    """Mean horizontal root speed of raw windows ``[N, T, 128|132]`` (units / s).
+
+    Content FID hardly sees where a clip goes (its classifier is trained on windows moved at
+    random on the floor): a model whose root stands still can score well. This shows it.
+    """
+    ground = np.asarray(raw)[..., [124, 126]]  # root x, z
+    return float(np.linalg.norm(np.diff(ground, axis=-2), axis=-1).mean() * fps)
+
+
 def mean_pairwise_distance(feats: np.ndarray) -> float:
     """Mean Euclidean distance over all pairs of rows of ``[N, D]`` (nan if N < 2)."""
     if len(feats) < 2:
@@ -670,7 +680,7 @@ def evaluate_model(run: Any, data: PreparedData, classifiers: Classifiers | str 
     - ``diversity`` (mean pairwise content-feature distance) and ``multimodality`` (the same
       within each (style, content) condition);
     - ``foot_skating`` (foot speed while in contact), ``jitter`` (mean |acceleration|) and
-      their generated / real ratios; ``contact_rate``;
+      their generated / real ratios; ``contact_rate``; ``root_speed`` (where the clips go);
     - ``quat_norm_*`` of the de-normalised rotations before renormalisation;
     - ``nn_train_*``: distance to the nearest training window, for generated and for held-out
       real windows (a generated/real ratio well below 1 means copying).
@@ -732,6 +742,7 @@ def evaluate_model(run: Any, data: PreparedData, classifiers: Classifiers | str 
         "diversity_real": mean_pairwise_distance(real_content),
         "multimodality": multimodality(gen_content, styles, contents),
         "multimodality_real": multimodality(real_content, real.styles, real.contents),
+        "root_speed": root_speed(gen.raw), "root_speed_real": root_speed(real.windows),
         "foot_skating": skate_gen, "foot_skating_real": skate_real,
         "foot_skating_ratio": _ratio(skate_gen, skate_real),
         "contacts_from": gen.contacts_from,
@@ -766,6 +777,7 @@ _SUMMARY = [("fid", "FID (content features, Eq. 13)", "fid_real_floor"),
             ("style_accuracy", "style accuracy", "style_accuracy_real"),
             ("diversity", "diversity", "diversity_real"),
             ("multimodality", "multimodality", "multimodality_real"),
+            ("root_speed", "root speed (units/s)", "root_speed_real"),
             ("foot_skating", "foot skating (units/s)", "foot_skating_real"),
             ("jitter", "jitter (units/s^2)", "jitter_real"),
             ("nn_train_generated", "distance to nearest train window", "nn_train_real"),

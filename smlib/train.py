@@ -118,7 +118,7 @@ class TrainConfig:
         if name == "cpu":
             # x0 prediction: measured better than eps after 500 steps on the 56-file data
             # (content FID 10.7 vs 24.7, style accuracy 0.30 vs 0.20); 7500 steps = 480k clips,
-            # about 18 minutes at 450 clips/s on 2 cores.
+            # 19 minutes at the measured 430 clips/s on 2 cores.
             cfg = cls(model=ModelConfig.preset("cpu", prediction="x0"), batch_size=64,
                       max_steps=budget(7_500, 20), checkpoint_every=budget(500, 10))
         else:

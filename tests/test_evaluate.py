@@ -142,6 +142,15 @@ def test_matched_floor_is_lower_when_the_mixes_differ():
     assert matched < 0.5 * plain
 
 
+def test_root_speed_of_a_straight_walk_and_of_a_clip_on_the_spot():
+    raw = np.zeros((2, 31, 132))
+    raw[0, :, 124] = np.arange(31) * 3.0  # 3 units per frame along x
+    raw[0, :, 126] = np.arange(31) * 4.0  # and 4 along z: 5 per frame
+    assert E.root_speed(raw[:1], fps=30) == pytest.approx(150.0)
+    assert E.root_speed(raw[1:]) == 0.0
+    assert E.root_speed(raw) == pytest.approx(75.0)
+
+
 def test_fid_small_sample_bias_and_the_real_floor():
     rng = np.random.default_rng(7)
     pool, heldout = rng.normal(size=(400, 32)), rng.normal(size=(400, 32))
@@ -265,7 +274,8 @@ def test_evaluate_model_end_to_end(tiny_run: Path, xia: PreparedData, classifier
     json.dumps(metrics, allow_nan=False)
     for key in ("fid", "fid_real_floor", "style_fid", "kid", "content_accuracy", "style_accuracy",
                 "content_accuracy_real", "diversity", "multimodality", "foot_skating", "foot_skating_real",
-                "jitter", "jitter_ratio", "quat_norm_mean", "nn_train_generated", "nn_train_real"):
+                "jitter", "jitter_ratio", "quat_norm_mean", "nn_train_generated", "nn_train_real",
+                "root_speed", "root_speed_real"):
         assert np.isfinite(metrics[key]), key
     assert metrics["n_generated"] == 40 and metrics["n_heldout"] == len(xia.heldout)
     assert metrics["fid_ci95"][0] < metrics["fid"] < metrics["fid_ci95"][1]
