@@ -119,13 +119,18 @@ BUDGETS: dict[str, Budget] = {
 }
 
 
+def _named(table: dict[str, Any], value: Any, entry_type: type, kind: str) -> Any:
+    """``table[value]``, or ``value`` itself if it is an ``entry_type``; SmlibError otherwise."""
+    if isinstance(value, entry_type):
+        return value
+    if value not in table:
+        raise SmlibError(f"unknown ablation {kind} {value!r}; valid {kind}s: {', '.join(table)}")
+    return table[value]
+
+
 def named_budget(preset: str | Budget) -> Budget:
     """The ``Budget`` called ``preset`` (a ``Budget`` is returned as it is)."""
-    if isinstance(preset, Budget):
-        return preset
-    if preset not in BUDGETS:
-        raise SmlibError(f"unknown ablation preset {preset!r}; valid presets: {', '.join(BUDGETS)}")
-    return BUDGETS[preset]
+    return _named(BUDGETS, preset, Budget, "preset")
 
 
 def resolve_budget(preset: str | Budget) -> Budget:
@@ -158,11 +163,7 @@ def variant_config(variant: str | Variant, budget: str | Budget = "cpu", seed: i
 
 
 def _variant(name: str | Variant) -> Variant:
-    if isinstance(name, Variant):
-        return name
-    if name not in VARIANTS:
-        raise SmlibError(f"unknown ablation variant {name!r}; valid variants: {', '.join(VARIANTS)}")
-    return VARIANTS[name]
+    return _named(VARIANTS, name, Variant, "variant")
 
 
 # ----------------------------------------------------------------------------- ratio intervals
