@@ -141,6 +141,9 @@ class LossWeights:
     ``velocity`` = lambda_5, ``acceleration`` = lambda_6. The switches turn terms off:
     ``use_foot``, ``use_root``, ``use_physical`` (velocity and acceleration) and
     ``use_discriminator`` (when off, the trainer need not run the discriminator at all).
+    ``physical_target="zero"`` is Eqs. 9-10 as printed (every velocity pulled to zero);
+    ``"data"`` compares the estimate's velocities and accelerations with the clip's, which
+    penalises the high-frequency part of the error without slowing real motion down.
     ``LossWeights.ablation(name)`` builds the paper's variants.
     """
 
@@ -155,10 +158,13 @@ class LossWeights:
     use_physical: bool = True
     use_discriminator: bool = True
     foot_kind: str = "bce"  # "bce" | "mse", see foot_contact_loss
+    physical_target: str = "zero"  # "zero" (Eqs. 9-10) | "data": see velocity_loss
 
     def __post_init__(self) -> None:
         if self.foot_kind not in ("bce", "mse"):
             raise SmlibError(f"LossWeights.foot_kind={self.foot_kind!r}; expected 'bce' or 'mse'")
+        if self.physical_target not in ("zero", "data"):
+            raise SmlibError(f"LossWeights.physical_target={self.physical_target!r}; expected 'zero' or 'data'")
         for name in TERMS:
             if getattr(self, name) < 0:
                 raise SmlibError(f"LossWeights.{name}={getattr(self, name)}; weights must be >= 0")

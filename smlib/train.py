@@ -119,7 +119,11 @@ class TrainConfig:
             # x0 prediction: measured better than eps after 500 steps on the 56-file data
             # (content FID 10.7 vs 24.7, style accuracy 0.30 vs 0.20); 7500 steps = 480k clips,
             # 19 minutes at the measured 430 clips/s on 2 cores.
-            cfg = cls(model=ModelConfig.preset("cpu", prediction="x0"), batch_size=64,
+            # Eqs. 9-10 against the clip's own derivatives, 30x the noise term: an x0 regression's
+            # error is nearly white, and with the paper's form (weight 0.01) the samples shook 4.5x
+            # more than real motion; this gives 1.85x (README, "Smooth samples").
+            weights = LossWeights(physical_target="data", velocity=30.0, acceleration=30.0)
+            cfg = cls(model=ModelConfig.preset("cpu", prediction="x0"), losses=weights, batch_size=64,
                       max_steps=budget(7_500, 20), checkpoint_every=budget(500, 10))
         else:
             cfg = cls(model=ModelConfig.preset("gpu"), batch_size=128,
@@ -349,13 +353,14 @@ def loss_terms(parts: _Parts, batch: dict[str, torch.Tensor], generator: torch.G
     # sqrt(alpha_bar_t) x0_hat: Eqs. 9-10 at small t, O(1) at large t (1.5, 4.6 at init).
     # "none" is the literal paper formula.
     if "velocity" in names or "acceleration" in names:
-        physical = x0_hat
+        physical, target = x0_hat, x0 if cfg.losses.physical_target == "data" else None
         if cfg.physical_weighting == "alpha_bar":
-            physical = parts.diffusion.gather("sqrt_alphas_cumprod", t, x0_hat) * x0_hat
+            scale = parts.diffusion.gather("sqrt_alphas_cumprod", t, x0_hat)
+            physical, target = scale * x0_hat, None if target is None else scale * target
         if "velocity" in names:
-            terms["velocity"] = losses.velocity_loss(physical)
+            terms["velocity"] = losses.velocity_loss(physical, target)
         if "acceleration" in names:
-            terms["acceleration"] = losses.acceleration_loss(physical)
+            terms["acceleration"] = losses.acceleration_loss(physical, target)
     if "adversarial" not in names:
         return terms, None
 

@@ -186,7 +186,7 @@ def test_absent_terms_add_nothing_and_unknown_terms_are_refused():
 
 
 def test_loss_weights_validate_and_round_trip():
-    weights = LossWeights.ablation("no_disc", velocity=0.1, foot_kind="mse")
+    weights = LossWeights.ablation("no_disc", velocity=0.1, foot_kind="mse", physical_target="data")
     assert LossWeights.from_dict(weights.to_dict()) == weights
     assert not weights.enabled("adversarial") and weights.enabled("velocity")
     assert set(ABLATIONS) == {"full", "no_foot", "no_root", "no_physical", "no_disc", "ddpm", "findlay"}
@@ -196,5 +196,7 @@ def test_loss_weights_validate_and_round_trip():
         LossWeights(root=-1)
     with pytest.raises(SmlibError, match="foot_kind"):
         LossWeights(foot_kind="hinge")
+    with pytest.raises(SmlibError, match="physical_target='clip'; expected 'zero' or 'data'"):
+        LossWeights(physical_target="clip")
     with pytest.raises(SmlibError, match="unknown loss term"):
         LossWeights().enabled("style")

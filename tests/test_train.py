@@ -73,6 +73,9 @@ def test_presets_and_config_round_trip():
         values = json.loads(json.dumps(cfg.to_dict()))
         assert T.TrainConfig.from_dict(values) == cfg
     assert T.TrainConfig.preset("gpu").batch_size == 128
+    gpu_losses, cpu_losses = T.TrainConfig.preset("gpu").losses, T.TrainConfig.preset("cpu").losses
+    assert gpu_losses == losses.LossWeights()  # the paper's Eq. 12 weights and Eqs. 9-10 as printed
+    assert (cpu_losses.physical_target, cpu_losses.velocity, cpu_losses.acceleration) == ("data", 30.0, 30.0)
     with pytest.raises(SmlibError, match="valid presets: cpu, gpu"):
         T.TrainConfig.preset("laptop")
     with pytest.raises(SmlibError, match="unknown TrainConfig keys"):
@@ -215,6 +218,18 @@ def test_alpha_bar_weighting_tames_the_physical_terms(small, tmp_path):
     for term in ("velocity", "acceleration"):  # eps errors amplified by 1/sqrt(alpha_bar_t)
         assert first["none"][term][0] > 20 * first["alpha_bar"][term][0], term
     assert first["none"]["noise"] == first["alpha_bar"]["noise"]  # the same draws
+
+
+def test_physical_target_data_matches_the_clip_instead_of_zero(small, tmp_path):
+    # An untrained x0 model predicts exactly 0 (zero-initialised head and filter): a still clip.
+    model = dataclasses.replace(TINY, prediction="x0")
+    first = {target: T.train(tiny_config(model=model, max_steps=1,
+                                         losses=losses.LossWeights(physical_target=target)),
+                             small, tmp_path / target, progress=False) for target in ("zero", "data")}
+    for term in ("velocity", "acceleration"):
+        assert first["zero"][term][0] == 0.0, term  # Eqs. 9-10: a still estimate costs nothing
+        assert first["data"][term][0] > 1e-3, term  # ... but it misses the clip's own motion
+    assert first["zero"]["noise"] == first["data"]["noise"]
 
 
 def test_switched_off_terms_are_absent_and_carry_no_gradient(small, tmp_path):
