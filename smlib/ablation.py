@@ -279,21 +279,20 @@ def _ensure_evaluated(run_dir: Path, data: PreparedData, classifiers: Classifier
 
 # ----------------------------------------------------------------------------- the study
 
+#: ``evaluate_model`` measures copied into every row as they are (and averaged over seeds).
+MOTION_METRICS = ("content_accuracy", "style_accuracy", "foot_skating_ratio", "jitter_ratio",
+                  "root_speed", "root_speed_real")
 #: Columns of ``results/ablation_<preset>.csv``, one row per (variant, seed).
 RUN_COLUMNS = ("variant", "label", "table", "seed", "steps", "train_seconds", "fid", "fid_ci_low",
                "fid_ci_high", "fid_real_floor", "fid_real_floor_matched", "kid", "kid_ci_low",
-               "kid_ci_high", "style_fid",
-               "style_fid_ci_low", "style_fid_ci_high", "style_fid_real_floor", "content_accuracy",
-               "style_accuracy", "foot_skating_ratio", "jitter_ratio", "root_speed", "root_speed_real",
-               "ratio_to_full", "ratio_ci_low", "ratio_ci_high", "paper_fid", "paper_ratio", "n_samples", "sampler", "sampler_steps",
-               "eval_seconds")
+               "kid_ci_high", "style_fid", "style_fid_ci_low", "style_fid_ci_high",
+               "style_fid_real_floor", *MOTION_METRICS, "ratio_to_full", "ratio_ci_low", "ratio_ci_high",
+               "paper_fid", "paper_ratio", "n_samples", "sampler", "sampler_steps", "eval_seconds")
 #: Columns of ``results/ablation_<preset>_summary.csv``, one row per variant (mean over seeds;
 #: ``*_low``/``*_high`` span the widest per-seed 95% interval, ``fid_std`` is the spread over seeds).
 SUMMARY_COLUMNS = ("variant", "label", "table", "n_seeds", "steps", "train_seconds", "fid", "fid_std",
                    "fid_low", "fid_high", "fid_real_floor", "fid_real_floor_matched", "kid", "style_fid",
-                   "content_accuracy",
-                   "style_accuracy", "foot_skating_ratio", "jitter_ratio", "root_speed", "root_speed_real",
-                   "ratio_to_full", "ratio_low", "ratio_high", "paper_fid", "paper_ratio")
+                   *MOTION_METRICS, "ratio_to_full", "ratio_low", "ratio_high", "paper_fid", "paper_ratio")
 
 
 @dataclass
@@ -324,9 +323,7 @@ def _run_row(variant: Variant, seed: int, metrics: dict[str, Any], budget: Budge
         row[key] = _number(metrics[key])
         row[f"{key}_ci_low"], row[f"{key}_ci_high"] = map(_number, metrics[f"{key}_ci95"])
     row |= {key: _number(metrics.get(key)) for key in ("fid_real_floor", "fid_real_floor_matched",
-                                                        "style_fid_real_floor", "content_accuracy",
-                                                   "style_accuracy", "foot_skating_ratio", "jitter_ratio",
-                                                   "root_speed", "root_speed_real")}
+                                                        "style_fid_real_floor", *MOTION_METRICS)}
     row |= {"paper_fid": variant.paper_fid, "paper_ratio": variant.paper_fid / VARIANTS[REFERENCE].paper_fid,
             "n_samples": metrics["n_generated"], "sampler": budget.sampler, "sampler_steps": metrics["steps"],
             "eval_seconds": metrics["seconds_total"]}
@@ -373,9 +370,7 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "fid": mean("fid"), "fid_std": float(np.std(col("fid"), ddof=1)) if len(mine) > 1 else float("nan"),
             "fid_low": float(col("fid_ci_low").min()), "fid_high": float(col("fid_ci_high").max()),
             **{k: mean(k) for k in ("fid_real_floor", "fid_real_floor_matched", "kid", "style_fid",
-                                    "content_accuracy", "style_accuracy",
-                                    "foot_skating_ratio", "jitter_ratio", "root_speed", "root_speed_real",
-                                    "ratio_to_full")},
+                                    *MOTION_METRICS, "ratio_to_full")},
             "ratio_low": float(col("ratio_ci_low").min()), "ratio_high": float(col("ratio_ci_high").max()),
             "paper_fid": first["paper_fid"], "paper_ratio": first["paper_ratio"],
         })

@@ -353,7 +353,7 @@ def loss_terms(parts: _Parts, batch: dict[str, torch.Tensor], generator: torch.G
     # sqrt(alpha_bar_t) x0_hat: Eqs. 9-10 at small t, O(1) at large t (1.5, 4.6 at init).
     # "none" is the literal paper formula.
     if "velocity" in names or "acceleration" in names:
-        physical, target = x0_hat, x0 if cfg.losses.physical_target == "data" else None
+        physical, target = x0_hat, (x0 if cfg.losses.physical_target == "data" else None)
         if cfg.physical_weighting == "alpha_bar":
             scale = parts.diffusion.gather("sqrt_alphas_cumprod", t, x0_hat)
             physical, target = scale * x0_hat, None if target is None else scale * target
