@@ -41,7 +41,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from smlib.config import DEFAULT_CACHE, budget
-from smlib.data import CONTENTS, N_MOTION, STYLES, Normalizer, PreparedData
+from smlib.data import CONTENTS, N_MOTION, N_ROTATION, STYLES, Normalizer, PreparedData
 from smlib.errors import CheckpointError, DataError, SmlibError
 from smlib.features import features_to_motion, foot_contacts
 from smlib.kinematics import forward_kinematics
@@ -586,7 +586,7 @@ def root_speed(raw: np.ndarray, fps: float = FPS) -> float:
     Content FID hardly sees where a clip goes (its classifier is trained on windows moved at
     random on the floor): a model whose root stands still can score well. This shows it.
     """
-    ground = np.asarray(raw)[..., [124, 126]]  # root x, z
+    ground = np.asarray(raw)[..., [N_ROTATION, N_ROTATION + 2]]  # root x, z (y is up)
     return float(np.linalg.norm(np.diff(ground, axis=-2), axis=-1).mean() * fps)
 
 

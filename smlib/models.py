@@ -339,7 +339,6 @@ class Denoiser(nn.Module):
                 out["root_velocity"] = root[:, ROOT_CHANNELS:, 1:T]
         return {key: value[..., :T] for key, value in out.items()}
 
-
     def filter_input(self, x: Tensor, cond: Tensor) -> Tensor:
         """The skip path: each channel of ``x [B, C, T]`` filtered in time by its own taps from ``cond``."""
         k = self.cfg.skip_kernel
