@@ -26,7 +26,8 @@ from smlib import evaluate as E  # noqa: E402
 from smlib.data import load_dataset  # noqa: E402
 from smlib.diffusion import Diffusion  # noqa: E402
 from smlib.models import Denoiser, ModelConfig, count_parameters  # noqa: E402
-from smlib.train import Run, TrainConfig, load_run  # noqa: E402
+from smlib.recipe import TrainConfig  # noqa: E402
+from smlib.runs import Run, load_run  # noqa: E402
 
 STAGES = ("sampling", "features", "scores")
 
@@ -36,7 +37,7 @@ def stand_in_run(data) -> Run:
     cfg = TrainConfig.preset("cpu")
     cfg.model = ModelConfig.preset("cpu", n_channels=len(data.normalizer.active))
     torch.manual_seed(0)
-    return Run(model=Denoiser(cfg.model).eval(), diffusion=Diffusion(cfg.schedule, cfg.diffusion_steps),
+    return Run(model=Denoiser(cfg.model).eval(), diffusion=Diffusion(cfg.schedule, cfg.num_timesteps),
                normalizer=data.normalizer, config=cfg, step=0, history={}, data_hash=data.data_hash,
                path=ROOT / "pretrained" / "untrained" / "checkpoint.pt")
 
@@ -65,7 +66,7 @@ def main() -> None:
     classifiers = E.resolve_classifiers(data, run_dir=Path(run.path).parent, say=lambda m: print(m))
     classifier_s = time.perf_counter() - start
 
-    results = [E.evaluate_model(run, data, classifiers, n_samples=args.n_samples, steps=args.steps, say=print)
+    results = [E.evaluate_model(run, data, classifiers, n_samples=args.n_samples, sampling_steps=args.steps, say=print)
                for _ in range(args.repeats)]
     best = min(results, key=lambda m: m["seconds_total"])
 

@@ -6,7 +6,7 @@ For each of the first ``--clips`` BVH files (30 fps features) it times ``smooth_
 ``remove_foot_skating`` on the real clip and on a generated-like copy (the clip with smooth
 noise on every rotation and on the root), and reports the foot skating (mean horizontal foot
 speed while in contact, units/s) before and after. Then it times
-``smlib.sampling.generate(run, "all", "all", steps=50)``: one batched DDIM-50 call for the
+``smlib.sampling.generate(run, "all", "all", sampling_steps=50)``: one batched DDIM-50 call for the
 8 styles x 6 contents grid, decoding included (target: <= 2 s). With no ``--checkpoint`` (and no
 ``pretrained/cpu/checkpoint.pt``) the run is an untrained CPU-preset model; the cost depends only
 on the architecture, but the table says which was used. Times are the best of ``--repeats``.
@@ -29,12 +29,14 @@ except ImportError:  # run from a source checkout without installing
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from smlib import sampling  # noqa: E402
 from smlib.bvh import read_bvh  # noqa: E402
-from smlib.data import Normalizer, make_windows  # noqa: E402
+from smlib.normalize import Normalizer  # noqa: E402
+from smlib.windows import make_windows  # noqa: E402
 from smlib.diffusion import Diffusion  # noqa: E402
 from smlib.features import features_to_motion, motion_to_features  # noqa: E402
 from smlib.models import Denoiser, ModelConfig  # noqa: E402
 from smlib.postprocess import foot_skating, remove_foot_skating, smooth_features  # noqa: E402
-from smlib.train import Run, TrainConfig  # noqa: E402
+from smlib.recipe import TrainConfig  # noqa: E402
+from smlib.runs import Run, load_run  # noqa: E402
 from timing import best_of  # noqa: E402
 
 
@@ -80,13 +82,13 @@ def untrained_run(paths: list[Path]) -> Run:
     normalizer = Normalizer.fit(windows)
     cfg = TrainConfig(model=ModelConfig.preset("cpu", n_channels=len(normalizer.active)))
     model = Denoiser(cfg.model).eval().requires_grad_(False)
-    return Run(model=model, diffusion=Diffusion(cfg.schedule, cfg.diffusion_steps), normalizer=normalizer,
+    return Run(model=model, diffusion=Diffusion(cfg.schedule, cfg.num_timesteps), normalizer=normalizer,
                config=cfg, step=0, history={}, data_hash="", path=Path("untrained"))
 
 
 def bench_grid(run: Run, name: str, steps: int, repeats: int) -> None:
-    sampling.generate(run, "all", "all", steps=2)  # warm up
-    seconds = best_of(repeats, lambda: sampling.generate(run, "all", "all", steps=steps))
+    sampling.generate(run, "all", "all", sampling_steps=2)  # warm up
+    seconds = best_of(repeats, lambda: sampling.generate(run, "all", "all", sampling_steps=steps))
     target = "meets" if seconds <= 2.0 else "misses"
     print(f"\n{'task':<44} {'model':<36} {'s':>6}")
     print(f"{f'generate 8x6 grid, 48 clips, DDIM-{steps}':<44} {name:<36} {seconds:>6.2f}  ({target} the 2 s target)")
@@ -113,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     bench_cleanup(paths, args.repeats)
     checkpoint = args.checkpoint or sampling.default_checkpoint()
     if checkpoint.exists():
-        bench_grid(sampling.load_generator(checkpoint), f"trained ({checkpoint.parent.name})", args.steps, args.repeats)
+        bench_grid(load_run(checkpoint), f"trained ({checkpoint.parent.name})", args.steps, args.repeats)
     else:
         bench_grid(untrained_run(paths), "untrained cpu preset (no checkpoint)", args.steps, args.repeats)
     return 0

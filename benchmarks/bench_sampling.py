@@ -86,12 +86,12 @@ def main() -> None:
 
     zero = ZeroCostModel(x)
     generator = torch.Generator().manual_seed(1)
-    ddim_overhead = best_of(args.repeats, lambda: diffusion.ddim_sample(zero, x_T=x, steps=args.ddim_steps, **cond))
+    ddim_overhead = best_of(args.repeats, lambda: diffusion.ddim_sample(zero, x_T=x, sampling_steps=args.ddim_steps, **cond))
     ddim_eta_overhead = best_of(args.repeats, lambda: diffusion.ddim_sample(
-        zero, x_T=x, steps=args.ddim_steps, eta=1.0, generator=generator, **cond))
+        zero, x_T=x, sampling_steps=args.ddim_steps, eta=1.0, generator=generator, **cond))
     ddpm_overhead = best_of(max(1, args.repeats // 2), lambda: diffusion.ddpm_sample(zero, x_T=x, generator=generator, **cond))
     noise_s = best_of(20, lambda: torch.randn(x.shape, generator=generator))  # DDPM / eta > 0 draw one per step
-    ddim_total = best_of(1, lambda: diffusion.ddim_sample(network, x_T=x, steps=args.ddim_steps, **cond))
+    ddim_total = best_of(1, lambda: diffusion.ddim_sample(network, x_T=x, sampling_steps=args.ddim_steps, **cond))
     if args.ddpm:
         ddpm_total, ddpm_note = best_of(1, lambda: diffusion.ddpm_sample(network, x_T=x, generator=generator, **cond)), ""
     else:

@@ -3,9 +3,16 @@
 A teaching rebuild of Chang, Findlay, Zhang and Shum, "Unifying Human Motion Synthesis and
 Style Transfer with Denoising Diffusion Probabilistic Models" (GRAPP 2023).
 
-Modules (one concept each): ``rotations``, ``bvh``, ``kinematics``, ``skeleton``, ``features``,
-``data``, ``diffusion``, ``models``, ``losses``, ``train``, ``evaluate``, ``postprocess``,
-``plotting``, ``sampling``, ``ablation``, ``course``; ``config`` holds presets and fast mode.
+A flat package, one concept per module, in the order the course meets them:
+
+- data: ``rotations``, ``bvh``, ``kinematics``, ``skeleton``, ``layout`` (the 132 channels),
+  ``features``, ``xia`` (names, labels, splits), ``windows``, ``normalize``, ``data``, ``download``;
+- the method: ``diffusion``, ``toy``, ``models``, ``losses``, ``recipe`` (TrainConfig and its
+  presets), ``train``, ``runs`` (checkpoints, ``load_run``, the pretrained model);
+- using it: ``sampling``, ``editing``, ``postprocess``, ``plotting``, ``viewer``;
+- measuring it: ``metrics``, ``classifiers``, ``evaluate``, ``ablation``;
+- around it: ``config`` (fast mode, data and cache folders), ``errors``, ``files`` (atomic
+  writes), ``cli``, ``course``.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -35,7 +35,6 @@ import hashlib
 import json
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,35 +46,40 @@ import torch
 from matplotlib.figure import Figure
 from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
 
+from smlib.classifiers import Classifiers, load_classifiers, train_classifiers
 from smlib.config import data_dir, fast_mode
 from smlib.data import PreparedData, load_dataset
 from smlib.errors import CheckpointError, SmlibError
-from smlib.evaluate import Classifiers, evaluate_model, fid, load_classifiers, train_classifiers
-from smlib.train import RESUMABLE_KEYS, TrainConfig, apply_switches, load_checkpoint, load_run, read_history, train
+from smlib.evaluate import evaluate_model
+from smlib.files import atomic_write, atomic_write_json
+from smlib.layout import n_diffused
+from smlib.metrics import fid, resample_rows
+from smlib.recipe import TrainConfig, apply_variant, config_differences
+from smlib.runs import load_checkpoint, load_run, read_history
+from smlib.train import train
 
 # ----------------------------------------------------------------------------- the variants
 
 
 @dataclass(frozen=True)
 class Variant:
-    """One row of the paper's Tables 2-3 and how to train it with ``smlib.train``."""
+    """One row of the paper's Tables 2-3. How to train it is ``recipe.apply_variant(cfg, name)``
+    (the loss switches of ``losses.ABLATIONS``, the networks of ``recipe.BASELINE_NETWORKS``)."""
 
-    name: str
+    name: str  # a key of losses.ABLATIONS
     label: str  # as printed in the paper
     table: int  # 2 = comparison with earlier methods, 3 = ablation of the multi-task design
     paper_fid: float
-    baseline: str | None = None  # TrainConfig.preset(..., baseline=...)
-    switches: tuple[str, ...] = ()  # apply_switches flags turned on, e.g. ("no_foot",)
 
 
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("full", "Ours (full)", 2, 56.73),
-    Variant("no_foot", "w/o foot loss", 3, 74.68, switches=("no_foot",)),
-    Variant("no_root", "w/o root loss", 3, 118.20, switches=("no_root",)),
-    Variant("no_physical", "w/o physical loss", 3, 139.44, switches=("no_physical",)),
-    Variant("no_disc", "w/o discriminator", 3, 106.29, switches=("no_disc",)),
-    Variant("ddpm", "DDPM (Ho et al., 2020)", 2, 198.67, baseline="ddpm"),
-    Variant("findlay", "Findlay et al. (2022)", 2, 158.47, baseline="findlay"),
+    Variant("no_foot", "w/o foot loss", 3, 74.68),
+    Variant("no_root", "w/o root loss", 3, 118.20),
+    Variant("no_physical", "w/o physical loss", 3, 139.44),
+    Variant("no_disc", "w/o discriminator", 3, 106.29),
+    Variant("ddpm", "DDPM (Ho et al., 2020)", 2, 198.67),
+    Variant("findlay", "Findlay et al. (2022)", 2, 158.47),
 )}
 REFERENCE = "full"  # ratios are taken to this variant
 
@@ -89,7 +93,7 @@ class Budget:
 
     ``train_preset`` picks the network and optimiser (``TrainConfig.preset``); ``batch_size``
     None keeps the preset's. Evaluation draws ``n_samples`` windows with ``sampler``
-    (``sampler_steps`` DDIM steps; DDPM always runs the full chain).
+    (``sampling_steps`` DDIM steps; DDPM always runs the full chain).
     """
 
     name: str
@@ -97,7 +101,7 @@ class Budget:
     max_steps: int | None  # None: the preset's own
     n_samples: int
     sampler: str = "ddim"
-    sampler_steps: int = 50
+    sampling_steps: int = 50
     classifier_steps: int | None = None  # None: smlib.evaluate's default
     n_boot: int = 200
     batch_size: int | None = None
@@ -106,13 +110,13 @@ class Budget:
 
 BUDGETS: dict[str, Budget] = {
     # CI and SMLIB_FAST=1: seconds per variant; the numbers only show that the machinery works.
-    "quick": Budget("quick", "cpu", max_steps=4, n_samples=16, sampler_steps=4, classifier_steps=20,
+    "quick": Budget("quick", "cpu", max_steps=4, n_samples=16, sampling_steps=4, classifier_steps=20,
                     n_boot=20, batch_size=16, device="cpu"),
     # The 7-variant study in about 45 minutes on 2 laptop cores. Measured (committed study): one
     # variant takes 570-860 s on one thread beside a second process, so two single-thread processes
     # splitting the variants finish in ~45 min, plus ~15 s per evaluation (the full model alone
     # trains at ~430 clips/s on 2 threads). 168 samples = 2 x 84 held-out labels.
-    "cpu": Budget("cpu", "cpu", max_steps=3000, n_samples=168, sampler_steps=50, n_boot=200, device="cpu"),
+    "cpu": Budget("cpu", "cpu", max_steps=3000, n_samples=168, sampling_steps=50, n_boot=200, device="cpu"),
     # Reference scale: Table 1's network and batch, the preset's 200k steps, 768 full-chain
     # DDPM samples per model as in the reference evaluation.
     "gpu": Budget("gpu", "gpu", max_steps=None, n_samples=768, sampler="ddpm", n_boot=200),
@@ -149,8 +153,7 @@ def variant_config(variant: str | Variant, budget: str | Budget = "cpu", seed: i
     """
     variant = _variant(variant)
     budget = named_budget(budget)
-    cfg = TrainConfig.preset(budget.train_preset, baseline=variant.baseline)
-    cfg = apply_switches(cfg, **{flag: True for flag in variant.switches})
+    cfg = apply_variant(TrainConfig.preset(budget.train_preset), variant.name)
     steps = max_steps or budget.max_steps or cfg.max_steps
     changes: dict[str, Any] = dict(seed=seed, max_steps=steps, device=budget.device,
                                    checkpoint_every=min(cfg.checkpoint_every, steps),
@@ -170,13 +173,16 @@ def _variant(name: str | Variant) -> Variant:
 
 
 def ratio_interval(generated: np.ndarray, reference: np.ndarray, real: np.ndarray, n_boot: int = 200,
-                   level: float = 0.95, seed: int = 0) -> tuple[float, float, float]:
+                   level: float = 0.95, seed: int = 0, groups: np.ndarray | None = None,
+                   real_groups: np.ndarray | None = None) -> tuple[float, float, float]:
     """``FID(generated, real) / FID(reference, real)`` and its paired bootstrap ``level`` interval.
 
     Features ``[N, D]``; ``generated`` and ``reference`` have one row per label pair, in the same
     order (every variant is evaluated on the same labels and seed), so each replicate resamples
     PAIRS of rows, and one resample of the real set serves numerator and denominator: what the
-    two models share cancels in the ratio as it does in the point value.
+    two models share cancels in the ratio as it does in the point value. Given ``groups`` (the
+    real clip each generated row copies its labels from) and ``real_groups`` (each real row's
+    clip), a replicate draws whole clips instead of rows (``metrics.bootstrap_ci``).
 
     Resampling duplicates points, which inflates both FIDs; the replicates are therefore
     re-centred on the point value, in log space (a ratio's spread is multiplicative, and a
@@ -185,16 +191,24 @@ def ratio_interval(generated: np.ndarray, reference: np.ndarray, real: np.ndarra
     """
     if len(generated) != len(reference):
         raise SmlibError(f"paired sets must have one row per label pair: {len(generated)} vs {len(reference)} rows")
+    if (groups is None) != (real_groups is None):
+        raise SmlibError("give both groups (generated rows' clips) and real_groups (real rows' clips), or neither")
     numerator, denominator = fid(generated, real), fid(reference, real)
     if not (numerator > 0 and denominator > 0):
         point = numerator / denominator if denominator > 0 else float("nan")
         return float(point), float("nan"), float("nan")
     rng = np.random.default_rng(seed)
-    logs = np.empty(n_boot)
-    for i in range(n_boot):
-        pairs, r = rng.integers(0, len(generated), len(generated)), real[rng.integers(0, len(real), len(real))]
+    shared = None if groups is None else np.union1d(groups, real_groups)
+    logs = []
+    while len(logs) < n_boot:
+        drawn = None if shared is None else shared[rng.integers(0, len(shared), len(shared))]
+        pairs = resample_rows(rng, len(generated), groups, drawn)
+        r = real[resample_rows(rng, len(real), real_groups, drawn)]
+        if len(pairs) < 2 or len(r) < 2:
+            continue
         with np.errstate(divide="ignore"):
-            logs[i] = np.log(fid(generated[pairs], r)) - np.log(fid(reference[pairs], r))
+            logs.append(np.log(fid(generated[pairs], r)) - np.log(fid(reference[pairs], r)))
+    logs = np.array(logs)
     logs = logs[np.isfinite(logs)]
     if not len(logs):
         return float(numerator / denominator), float("nan"), float("nan")
@@ -221,8 +235,7 @@ def shared_classifiers(data: PreparedData, path: Path, steps: int | None = None,
     renames it over ``path``, and both then judge by what ``path`` holds."""
     if not path.is_file():
         say(f"training the shared classifiers -> {path.name}")
-        mine = train_classifiers(data, steps=steps, seed=0).save(path.with_name(f"{path.name}.{os.getpid()}"))
-        os.replace(mine, path)
+        train_classifiers(data, steps=steps, seed=0).save(path)  # atomic: a concurrent study reads either file
     return load_classifiers(path, data), _file_sha256(path)
 
 
@@ -232,9 +245,7 @@ def _ensure_trained(cfg: TrainConfig, data: PreparedData, run_dir: Path, progres
     ckpt_path = run_dir / "checkpoint.pt"
     if ckpt_path.is_file():
         state = load_checkpoint(ckpt_path)
-        saved, wanted = state["config"], cfg.to_dict()
-        different = [k for k in sorted(set(saved) | set(wanted))
-                     if k not in RESUMABLE_KEYS and saved.get(k) != wanted.get(k)]
+        different = [d.split(":")[0] for d in config_differences(state["config"], cfg.to_dict())]
         if different or state["data_hash"] != data.data_hash:
             what = ", ".join(different) if different else "the data"
             raise CheckpointError(f"{ckpt_path} was trained with another {what} than this study "
@@ -249,7 +260,7 @@ def _ensure_trained(cfg: TrainConfig, data: PreparedData, run_dir: Path, progres
 
 
 def _evaluation_key(budget: Budget, n_samples: int, seed: int, step: int, classifiers_sha: str) -> dict[str, Any]:
-    return {"n_samples": n_samples, "sampler": budget.sampler, "sampler_steps": budget.sampler_steps,
+    return {"n_samples": n_samples, "sampler": budget.sampler, "sampling_steps": budget.sampling_steps,
             "n_boot": budget.n_boot, "seed": seed, "checkpoint_step": step, "classifiers_sha256": classifiers_sha}
 
 
@@ -266,14 +277,12 @@ def _ensure_evaluated(run_dir: Path, data: PreparedData, classifiers: Classifier
             return cached
     say(f"{run_dir.name}: evaluating {n_samples} samples ({budget.sampler})")
     metrics = evaluate_model(run, data, classifiers, n_samples=n_samples, sampler=budget.sampler,
-                             steps=budget.sampler_steps, seed=seed, n_boot=budget.n_boot,
+                             sampling_steps=budget.sampling_steps, seed=seed, n_boot=budget.n_boot,
                              features_path=features_path, say=say)
     metrics["ablation_key"] = key
     history = read_history(run_dir)
     metrics["train_seconds"] = float(history["wall_s"][-1]) if len(history.get("wall_s", ())) else None
-    tmp = metrics_path.with_name(f".{metrics_path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(metrics, indent=2) + "\n")
-    os.replace(tmp, metrics_path)
+    atomic_write_json(metrics_path, metrics)
     return metrics
 
 
@@ -287,7 +296,7 @@ RUN_COLUMNS = ("variant", "label", "table", "seed", "steps", "train_seconds", "f
                "fid_ci_high", "fid_real_floor", "fid_real_floor_matched", "kid", "kid_ci_low",
                "kid_ci_high", "style_fid", "style_fid_ci_low", "style_fid_ci_high",
                "style_fid_real_floor", *MOTION_METRICS, "ratio_to_full", "ratio_ci_low", "ratio_ci_high",
-               "paper_fid", "paper_ratio", "n_samples", "sampler", "sampler_steps", "eval_seconds")
+               "paper_fid", "paper_ratio", "n_samples", "sampler", "sampling_steps", "eval_seconds")
 #: Columns of ``results/ablation_<preset>_summary.csv``, one row per variant (mean over seeds;
 #: ``*_low``/``*_high`` span the widest per-seed 95% interval, ``fid_std`` is the spread over seeds).
 SUMMARY_COLUMNS = ("variant", "label", "table", "n_seeds", "steps", "train_seconds", "fid", "fid_std",
@@ -325,7 +334,7 @@ def _run_row(variant: Variant, seed: int, metrics: dict[str, Any], budget: Budge
     row |= {key: _number(metrics.get(key)) for key in ("fid_real_floor", "fid_real_floor_matched",
                                                         "style_fid_real_floor", *MOTION_METRICS)}
     row |= {"paper_fid": variant.paper_fid, "paper_ratio": variant.paper_fid / VARIANTS[REFERENCE].paper_fid,
-            "n_samples": metrics["n_generated"], "sampler": budget.sampler, "sampler_steps": metrics["steps"],
+            "n_samples": metrics["n_generated"], "sampler": budget.sampler, "sampling_steps": metrics["sampling_steps"],
             "eval_seconds": metrics["seconds_total"]}
     return row
 
@@ -338,7 +347,9 @@ def _add_ratios(rows: list[dict[str, Any]], features: dict[tuple[str, int], Path
             row["ratio_to_full"] = row["ratio_ci_low"] = row["ratio_ci_high"] = float("nan")
             continue
         with np.load(features[(row["variant"], row["seed"])]) as mine, np.load(ref) as full:
-            ratio = ratio_interval(mine["generated"], full["generated"], full["real"], n_boot, seed=row["seed"])
+            clips = ({"groups": full["generated_clips"], "real_groups": full["real_clips"]}
+                     if "real_clips" in full.files else {})
+            ratio = ratio_interval(mine["generated"], full["generated"], full["real"], n_boot, seed=row["seed"], **clips)
         row["ratio_to_full"], row["ratio_ci_low"], row["ratio_ci_high"] = ratio
 
 
@@ -384,13 +395,14 @@ def _format_value(value: Any) -> Any:
 
 
 def write_csv(path: Path, rows: list[dict[str, Any]], columns: Sequence[str]) -> Path:
-    """Write ``rows`` (dicts) with ``columns`` as the header; floats to 6 significant digits."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, columns, extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows({k: _format_value(v) for k, v in row.items()} for row in rows)
-    return path
+    """Write ``rows`` (dicts) with ``columns`` as the header, atomically; floats to 6 significant digits."""
+    import io
+
+    text = io.StringIO()
+    writer = csv.DictWriter(text, columns, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    writer.writerows({k: _format_value(v) for k, v in row.items()} for row in rows)
+    return atomic_write(path, lambda handle: handle.write(text.getvalue().encode()), fsync=False)
 
 
 def read_csv(path: str | os.PathLike) -> list[dict[str, Any]]:
@@ -445,11 +457,11 @@ def run_ablation(preset: str | Budget, data: PreparedData | str | os.PathLike, o
     rows, features = [], {}
     for name in names:
         variant = VARIANTS[name]
-        multitask = variant.baseline is None
-        channels = len(data.normalizer.active) + (0 if multitask else 4)
         for seed in seeds:
             run_dir = out_dir / "runs" / f"{name}-s{seed}"
-            cfg = variant_config(variant, budget, seed, max_steps, n_channels=channels)
+            cfg = variant_config(variant, budget, seed, max_steps)
+            cfg = dataclasses.replace(cfg, model=dataclasses.replace(
+                cfg.model, n_channels=n_diffused(len(data.normalizer.active), cfg.model.multitask)))
             _ensure_trained(cfg, data, run_dir, progress, say)
             metrics = _ensure_evaluated(run_dir, data, classifiers, classifiers_sha, budget, n_samples, seed,
                                         eval_device, say)
@@ -461,7 +473,7 @@ def run_ablation(preset: str | Budget, data: PreparedData | str | os.PathLike, o
     summary_path = write_csv(results / f"ablation_{budget.name}_summary.csv", summary, SUMMARY_COLUMNS)
     figure_path = results / f"ablation_{budget.name}.png"
     figure = plot_ablation(summary, rows, title=f"preset {budget.name}")
-    figure.savefig(figure_path)
+    atomic_write(figure_path, lambda handle: figure.savefig(handle, format="png"), fsync=False)
     plt.close(figure)
     return AblationResult(budget.name, rows, summary, csv_path, summary_path, figure_path)
 
@@ -575,20 +587,16 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def cli_main(args: argparse.Namespace) -> int:
-    try:
-        source = args.data if args.data is not None else data_dir()
-        if source is None:
-            from smlib.data import ensure_xia
+    source = args.data if args.data is not None else data_dir()
+    if source is None:
+        from smlib.xia import ensure_xia
 
-            source = ensure_xia()
-        start = time.perf_counter()
-        result = run_ablation(args.preset, load_dataset(source, progress=not args.quiet), args.out,
-                              variants=args.variants, seeds=args.seeds, max_steps=args.max_steps,
-                              n_samples=args.n_samples, progress=not args.quiet, results_dir=args.results,
-                              device=args.device)
-    except SmlibError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
+        source = ensure_xia()
+    start = time.perf_counter()
+    result = run_ablation(args.preset, load_dataset(source, progress=not args.quiet), args.out,
+                          variants=args.variants, seeds=args.seeds, max_steps=args.max_steps,
+                          n_samples=args.n_samples, progress=not args.quiet, results_dir=args.results,
+                          device=args.device)
     print(result.table())
     agreement = compare_with_paper(result.summary)
     print(f"\nKendall tau (measured vs paper order): {agreement['kendall_tau']:.2f}; pairs ordered as in the "

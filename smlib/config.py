@@ -1,4 +1,4 @@
-"""Run-wide settings: fast mode, where the data lives, and the training presets.
+"""Run-wide settings: fast mode, where the data and the cache live; reading config dataclasses.
 
 Fast mode (``SMLIB_FAST=1``) shrinks every budget (training steps, sample counts, sampler steps)
 so that notebooks and the CLI finish in seconds; it never skips a teaching step.
@@ -33,8 +33,13 @@ def data_dir() -> Path | None:
 
 
 def repo_root() -> Path:
-    """The source checkout holding this package (pretrained checkpoints live there)."""
+    """The source checkout holding this package (``results/`` lives there; a clone only)."""
     return Path(__file__).resolve().parent.parent
+
+
+def package_dir() -> Path:
+    """The folder of the installed ``smlib`` package (the pretrained model ships inside it)."""
+    return Path(__file__).resolve().parent
 
 
 def dataclass_from_dict(cls: type[T], values: dict[str, Any]) -> T:
@@ -46,5 +51,5 @@ def dataclass_from_dict(cls: type[T], values: dict[str, Any]) -> T:
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - names)
     if unknown:
-        raise SmlibError(f"unknown {cls.__name__} fields {unknown}; expected a subset of {sorted(names)}")
+        raise SmlibError(f"unknown {cls.__name__} keys {unknown}; valid keys: {sorted(names)}")
     return cls(**values)

@@ -1,10 +1,15 @@
-"""Denoising diffusion: noise schedules, the forward process, DDPM/DDIM sampling, guidance and
-style transfer.
+"""Denoising diffusion: noise schedules, the forward process, one DDPM or DDIM step, the samplers,
+classifier-free guidance, inpainting and style transfer.
 
-Notation (paper Eqs. 2, 3, 7, 8; Ho et al. 2020): ``t`` runs over ``0 .. steps-1``;
-``alpha_t = 1 - beta_t``; ``alpha_bar_t = prod_{s<=t} alpha_s``. The forward jump (Eq. 7) is
-``x_t = sqrt(alpha_bar_t) x_0 + sqrt(1 - alpha_bar_t) eps`` and its inverse (Eq. 8) recovers
-``x_0`` from a noise estimate. Below, ``a = sqrt(alpha_bar_t)`` and ``b = sqrt(1 - alpha_bar_t)``.
+Notation (paper Eqs. 2, 3, 7, 8; Ho et al. 2020): the chain has ``num_timesteps`` steps,
+``t = 0 .. num_timesteps - 1``; ``alpha_t = 1 - beta_t``; ``alpha_bar_t = prod_{s<=t} alpha_s``.
+The forward jump (Eq. 7) is ``x_t = sqrt(alpha_bar_t) x_0 + sqrt(1 - alpha_bar_t) eps`` and
+its inverse (Eq. 8) recovers ``x_0`` from a noise estimate. Below, ``a = sqrt(alpha_bar_t)`` and
+``b = sqrt(1 - alpha_bar_t)``.
+
+Three kinds of "steps", named apart as in diffusers: the chain's **timesteps**
+(``num_timesteps``, 1000), a sampler's **sampling steps** (network calls, e.g. DDIM with
+``sampling_steps=50``), and the trainer's optimiser **steps** (``TrainConfig.max_steps``).
 
 A *model* is any callable ``model(x_t, t, **cond)`` with ``t`` a LongTensor ``[B]``. It returns
 its prediction as a tensor, as the first element of a tuple, or in a dict under the key
@@ -13,8 +18,10 @@ returned from the last sampling step. ``model.prediction`` is ``"eps"`` (default
 ``"v"`` (``v = a eps - b x_0``, Salimans & Ho 2022).
 
 Samplers work on any tensor shape, draw only from the ``generator`` they are given, never change
-the model's train/eval mode, and run under ``torch.no_grad()``. Each step is a fixed handful of
-tensor operations whatever the batch size: all coefficients are Python floats looked up per step.
+the model's train/eval mode, and run under ``torch.no_grad()``. A sampler loop is the model
+call plus ``ddpm_step`` or ``ddim_step``, whose lines follow the published formulas; the
+coefficients are Python floats looked up once per step, so the sampler's own arithmetic is a
+fixed handful of tensor operations whatever the batch (0.66% of a network call, measured).
 """
 
 from __future__ import annotations
@@ -26,47 +33,53 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 from torch import Tensor, nn
-from tqdm import tqdm
+from tqdm.auto import tqdm
 
 from smlib.errors import SmlibError
 
+#: What a denoiser can predict.
 PREDICTIONS = ("eps", "x0", "v")
 
-#: Null labels of classifier-free guidance: one past the last real label (8 Xia styles,
-#: 6 contents), as in ``smlib.data.STYLES`` / ``CONTENTS``.
-NULL_STYLE, NULL_CONTENT = 8, 6
-
-#: Default clamp of the predicted x_0 while sampling. The reference clamps to [-1, 1] on z-scored
-#: data, which truncates about 20% of real rotation values (bug B3), so it is not the default.
-#: Measured on the first pretrained cpu model (x0 prediction, before the input filter; 84
-#: held-out-matched samples, DDIM-50):
-#: content FID 2.66 without a clamp, 2.66 at +-5, 2.67 at +-3, 2.73 at the per-channel training
-#: range, 16.5 at the reference's +-1. A 500-step eps model gave 24.7 unclamped and 20.5 at
-#: +-5: clamping at +-5 sigma costs nothing measurable and guards eps models against blow-ups.
+#: Default clamp of the predicted x_0 while sampling (decision D3 in docs/decisions.md). The
+#: reference clamps to [-1, 1] on z-scored data, which truncates about 20% of real rotation values
+#: (bug B3), so it is not the default.
 DEFAULT_CLIP_X0: float | tuple[Tensor, Tensor] | None = 5.0
 
 ClipX0 = float | tuple[Tensor, Tensor] | None
 
 
+def _host_checks(t: Tensor) -> bool:
+    """Whether value checks on ``t`` are free: a CPU tensor outside ``torch.compile`` tracing.
+
+    On a GPU a value check (``int(t.max())``) makes the host wait for the device, and under
+    ``torch.compile`` it breaks the graph; there the public entry points have validated already.
+    """
+    return t.device.type == "cpu" and not torch.compiler.is_compiling()
+
+
 # --------------------------------------------------------------------------- noise schedules
 
 
-def linear_beta_schedule(steps: int = 1000, start: float = 1e-4, end: float = 0.02) -> Tensor:
-    """The paper's (and Ho et al.'s) linear betas ``[steps]`` in float64.
+def linear_beta_schedule(num_timesteps: int = 1000, start: float = 1e-4, end: float = 0.02) -> Tensor:
+    """The paper's (and Ho et al.'s) linear betas ``[num_timesteps]`` in float64.
 
-    For ``steps != 1000`` both ends are scaled by ``1000 / steps`` (Nichol & Dhariwal 2021), so
-    a shorter chain still ends in (almost) pure noise; ``steps=1000`` is exactly 1e-4 -> 0.02.
+    For ``num_timesteps != 1000`` both ends are scaled by ``1000 / num_timesteps`` (Nichol &
+    Dhariwal 2021), so a shorter chain still ends in (almost) pure noise; 1000 steps give exactly
+    1e-4 -> 0.02. Taught in notebooks/01, section 1.
     """
-    scale = 1000.0 / steps
+    scale = 1000.0 / num_timesteps
     if scale * end >= 1.0:
-        raise SmlibError(f"linear schedule with steps={steps} gives beta_T={scale * end:.3f} >= 1; "
-                         f"use steps > {int(1000 * end)}")
-    return torch.linspace(scale * start, scale * end, steps, dtype=torch.float64)
+        raise SmlibError(f"linear schedule with {num_timesteps} timesteps gives beta_T={scale * end:.3f} >= 1; "
+                         f"use more than {int(1000 * end)} timesteps")
+    return torch.linspace(scale * start, scale * end, num_timesteps, dtype=torch.float64)
 
 
-def cosine_beta_schedule(steps: int = 1000, s: float = 0.008, max_beta: float = 0.999) -> Tensor:
-    """Nichol & Dhariwal's cosine betas ``[steps]`` in float64: ``alpha_bar(u) ~ cos^2((u+s)/(1+s) pi/2)``."""
-    u = torch.arange(steps + 1, dtype=torch.float64) / steps
+def cosine_beta_schedule(num_timesteps: int = 1000, s: float = 0.008, max_beta: float = 0.999) -> Tensor:
+    """Nichol & Dhariwal's cosine betas ``[num_timesteps]`` in float64: ``alpha_bar(u) ~ cos^2((u+s)/(1+s) pi/2)``.
+
+    Taught in notebooks/01, section 1.
+    """
+    u = torch.arange(num_timesteps + 1, dtype=torch.float64) / num_timesteps
     f = torch.cos((u + s) / (1 + s) * math.pi / 2) ** 2
     return (1 - f[1:] / f[:-1]).clamp(max=max_beta)
 
@@ -77,26 +90,18 @@ SCHEDULES: dict[str, Callable[[int], Tensor]] = {"linear": linear_beta_schedule,
 # --------------------------------------------------------------------------- parameterisations
 
 
-def lincomb(a: Any, x: Tensor, b: Any, y: Tensor) -> Tensor:
-    """``a x + b y`` for float or broadcastable tensor coefficients (two tensor ops when ``b`` is a float)."""
-    ax = a * x
-    if isinstance(b, Tensor) or ax.shape != y.shape or ax.dtype != y.dtype:
-        return ax + b * y
-    return ax.add_(y, alpha=b)  # in place on the fresh product: one allocation fewer
-
-
 def to_x0_eps(kind: str, prediction: Tensor, x_t: Tensor, a: Any, b: Any) -> tuple[Tensor, Tensor]:
     """``(x0_hat, eps_hat)`` from a model's prediction of ``kind`` at noise level ``a, b``.
 
     ``a, b`` are floats or tensors broadcastable to ``x_t``. Eq. 8 is the ``"eps"`` case:
-    ``x0_hat = (x_t - b eps) / a``.
+    ``x0_hat = (x_t - b eps) / a``. Taught in notebooks/03, section 4.
     """
     if kind == "eps":
-        return lincomb(1 / a, x_t, -b / a, prediction), prediction
+        return (x_t - b * prediction) / a, prediction
     if kind == "x0":
-        return prediction, lincomb(1 / b, x_t, -a / b, prediction)
+        return prediction, (x_t - a * prediction) / b
     if kind == "v":
-        return lincomb(a, x_t, -b, prediction), lincomb(a, prediction, b, x_t)
+        return a * x_t - b * prediction, a * prediction + b * x_t
     raise SmlibError(f"prediction must be one of {PREDICTIONS}, got {kind!r}")
 
 
@@ -104,11 +109,11 @@ def from_x0(kind: str, x0: Tensor, x_t: Tensor, a: Any, b: Any) -> Tensor:
     """The prediction of ``kind`` that corresponds to a clean estimate ``x0`` (inverse of ``to_x0_eps``)."""
     if kind == "x0":
         return x0
-    eps = lincomb(1 / b, x_t, -a / b, x0)
+    eps = (x_t - a * x0) / b
     if kind == "eps":
         return eps
     if kind == "v":
-        return lincomb(a, eps, -b, x0)
+        return a * eps - b * x0
     raise SmlibError(f"prediction must be one of {PREDICTIONS}, got {kind!r}")
 
 
@@ -137,18 +142,28 @@ def split_output(output: Any, kind: str, like: Tensor | None = None) -> tuple[Te
     return prediction, heads
 
 
-def clamp_x0(x0: Tensor, clip_x0: ClipX0) -> Tensor:
-    """Clamp a clean estimate: ``None`` (no clamp), ``k`` (to +-k) or ``(low, high)`` broadcastable tensors."""
+def check_clip_x0(clip_x0: ClipX0) -> ClipX0:
+    """``clip_x0`` if it is a valid clamp (None, a positive number, or a ``(low, high)`` pair)."""
     if clip_x0 is None:
-        return x0
+        return None
     if isinstance(clip_x0, (int, float)) and not isinstance(clip_x0, bool):
         if clip_x0 <= 0:
             raise SmlibError(f"clip_x0 must be positive, got {clip_x0}")
-        return x0.clamp(-clip_x0, clip_x0)
+        return clip_x0
     if isinstance(clip_x0, (tuple, list)) and len(clip_x0) == 2:
-        low, high = (torch.as_tensor(v, dtype=x0.dtype, device=x0.device) for v in clip_x0)
-        return torch.maximum(torch.minimum(x0, high), low)
+        return clip_x0
     raise SmlibError(f"clip_x0 must be None, a positive float or a (low, high) pair, got {clip_x0!r}")
+
+
+def clamp_x0(x0: Tensor, clip_x0: ClipX0) -> Tensor:
+    """Clamp a clean estimate: ``None`` (no clamp), ``k`` (to +-k) or ``(low, high)`` broadcastable tensors."""
+    clip_x0 = check_clip_x0(clip_x0)
+    if clip_x0 is None:
+        return x0
+    if isinstance(clip_x0, (int, float)):
+        return x0.clamp(-clip_x0, clip_x0)
+    low, high = (torch.as_tensor(v, dtype=x0.dtype, device=x0.device) for v in clip_x0)
+    return torch.maximum(torch.minimum(x0, high), low)
 
 
 @dataclass
@@ -170,71 +185,99 @@ class SampleResult:
 Callback = Callable[[int, Tensor, Tensor], None]
 
 
+@dataclass
+class Inpainting:
+    """What to hold fixed while sampling: ``known [B, D, T]`` values where ``mask`` is 1.
+
+    ``mask`` broadcasts against the sample (``[B, D, T]``, ``[B, 1, T]`` for whole frames,
+    ``[1, D, 1]`` for whole channels). After every step the known part of ``x_s`` is replaced
+    by the known values noised to level ``s`` with Eq. 7 (fresh noise), so the model always sees
+    a consistent ``x_s`` and fills in the rest (the replacement method of Song et al. 2021 and
+    Lugmayr et al. 2022). ``resample > 0`` is RePaint's resampling: each step is redone that many
+    more times after noising its result back up to the previous level, which lets the unknown
+    part harmonise with the known part (one network call per repeat). The returned sample
+    equals ``known`` exactly where the mask is 1. Taught in notebooks/06, section 6.
+    """
+
+    known: Tensor
+    mask: Tensor
+    resample: int = 0
+
+    def __post_init__(self) -> None:
+        self.mask = torch.as_tensor(self.mask, dtype=self.known.dtype, device=self.known.device)
+        if self.resample < 0:
+            raise SmlibError(f"Inpainting.resample={self.resample}; expected a count >= 0")
+        try:
+            torch.broadcast_shapes(self.mask.shape, self.known.shape)
+        except RuntimeError:
+            raise SmlibError(f"inpainting mask of shape {tuple(self.mask.shape)} does not broadcast against "
+                             f"the known values {tuple(self.known.shape)}") from None
+
+    def check(self, x: Tensor) -> None:
+        if self.known.shape != x.shape:
+            raise SmlibError(f"inpainting known values have shape {tuple(self.known.shape)}, the sample "
+                             f"{tuple(x.shape)}")
+
+
 # --------------------------------------------------------------------------- the diffusion
 
 
 class Diffusion:
-    """A noise schedule with its derived buffers, the forward process and the samplers.
+    """A noise schedule with its derived buffers, the forward process, one step of each sampler,
+    and the sampling loops.
 
-    All buffers are float64 tensors ``[steps]`` (attributes listed in ``BUFFERS``) for
+    All buffers are float64 tensors ``[num_timesteps]`` (attributes listed in ``BUFFERS``) for
     inspection and plotting; methods cast what they use to the input's dtype and device.
     """
 
     BUFFERS = (
         "betas", "alphas", "alphas_cumprod", "alphas_cumprod_prev", "sqrt_alphas_cumprod",
-        "sqrt_one_minus_alphas_cumprod", "sqrt_recip_alphas_cumprod", "sqrt_recipm1_alphas_cumprod",
-        "posterior_mean_coef1", "posterior_mean_coef2", "posterior_variance",
-        "posterior_log_variance_clipped",
+        "sqrt_one_minus_alphas_cumprod", "posterior_mean_coef1", "posterior_mean_coef2", "posterior_variance",
     )
 
-    def __init__(self, schedule: str = "linear", steps: int = 1000):
+    def __init__(self, schedule: str = "linear", num_timesteps: int = 1000):
         if schedule not in SCHEDULES:
             raise SmlibError(f"unknown schedule {schedule!r}; choose from {sorted(SCHEDULES)}")
-        if not isinstance(steps, int) or steps < 2:
-            raise SmlibError(f"steps must be an int >= 2, got {steps!r}")
-        self.schedule, self.steps = schedule, steps
-        self.betas = SCHEDULES[schedule](steps)
+        if not isinstance(num_timesteps, int) or num_timesteps < 2:
+            raise SmlibError(f"num_timesteps must be an int >= 2, got {num_timesteps!r}")
+        self.schedule, self.num_timesteps = schedule, num_timesteps
+        self.betas = SCHEDULES[schedule](num_timesteps)
         self.alphas = 1 - self.betas
         self.alphas_cumprod = torch.cumprod(self.alphas, 0)
         self.alphas_cumprod_prev = torch.cat([torch.ones(1, dtype=torch.float64), self.alphas_cumprod[:-1]])
         self.sqrt_alphas_cumprod = self.alphas_cumprod.sqrt()
         self.sqrt_one_minus_alphas_cumprod = (1 - self.alphas_cumprod).sqrt()
-        self.sqrt_recip_alphas_cumprod = (1 / self.alphas_cumprod).sqrt()
-        self.sqrt_recipm1_alphas_cumprod = (1 / self.alphas_cumprod - 1).sqrt()
-        # q(x_{t-1} | x_t, x_0) = N(coef1 x_0 + coef2 x_t, posterior_variance)
+        # q(x_{t-1} | x_t, x_0) = N(coef1 x_0 + coef2 x_t, posterior_variance), notebooks/02 section 2
         one_minus = 1 - self.alphas_cumprod
         self.posterior_mean_coef1 = self.betas * self.alphas_cumprod_prev.sqrt() / one_minus
         self.posterior_mean_coef2 = (1 - self.alphas_cumprod_prev) * self.alphas.sqrt() / one_minus
         self.posterior_variance = self.betas * (1 - self.alphas_cumprod_prev) / one_minus
-        # the variance is 0 at t=0; its log is clipped to the t=1 value (Ho et al.'s convention)
-        self.posterior_log_variance_clipped = torch.log(
-            torch.cat([self.posterior_variance[1:2], self.posterior_variance[1:]])
-        )
         self._cast: dict[tuple[str, torch.dtype, torch.device], Tensor] = {}
-        # Python-float copies for the samplers (one scalar per step, nothing proportional to B)
-        self._a = self.sqrt_alphas_cumprod.tolist()
-        self._b = self.sqrt_one_minus_alphas_cumprod.tolist()
+        # Python floats for the samplers: one scalar per step, nothing proportional to the batch
         self._alpha_bar = self.alphas_cumprod.tolist()
+        self._sigma = {"beta": self.betas.sqrt().tolist(), "posterior": self.posterior_variance.sqrt().tolist()}
 
     def __repr__(self) -> str:
-        return f"Diffusion(schedule={self.schedule!r}, steps={self.steps})"
+        return f"Diffusion(schedule={self.schedule!r}, num_timesteps={self.num_timesteps})"
 
     # ----------------------------------------------------------------- gathering coefficients
 
-    def _check_t(self, t: Tensor | int) -> Tensor | int:
+    def check_timesteps(self, t: Tensor | int) -> Tensor | int:
+        """``t`` if it is an int or integer tensor of timesteps in ``[0, num_timesteps - 1]``."""
+        last = self.num_timesteps - 1
         if isinstance(t, Tensor):
             if t.dtype.is_floating_point or t.dtype == torch.bool:
                 raise SmlibError(f"t must be an integer tensor, got dtype {t.dtype}")
-            if t.numel() and (int(t.min()) < 0 or int(t.max()) >= self.steps):
-                raise SmlibError(f"t must lie in [0, {self.steps - 1}], got values in [{int(t.min())}, {int(t.max())}]")
+            if t.numel() and _host_checks(t) and (int(t.min()) < 0 or int(t.max()) > last):
+                raise SmlibError(f"t must lie in [0, {last}], got values in [{int(t.min())}, {int(t.max())}]")
             return t
-        if isinstance(t, (int, np.integer)) and not isinstance(t, bool) and 0 <= t < self.steps:
+        if isinstance(t, (int, np.integer)) and not isinstance(t, bool) and 0 <= t <= last:
             return int(t)
-        raise SmlibError(f"t must be an int in [0, {self.steps - 1}] or a LongTensor [B], got {t!r}")
+        raise SmlibError(f"t must be an int in [0, {last}] or a LongTensor [B], got {t!r}")
 
     def gather(self, name: str, t: Tensor | int, like: Tensor) -> Tensor:
         """Buffer ``name`` at ``t`` shaped to broadcast against ``like`` (``[B, 1, ..., 1]``)."""
-        t = self._check_t(t)
+        t = self.check_timesteps(t)
         key = (name, like.dtype, like.device)
         if key not in self._cast:
             self._cast[key] = getattr(self, name).to(dtype=like.dtype, device=like.device)
@@ -250,7 +293,10 @@ class Diffusion:
 
     def q_sample(self, x0: Tensor, t: Tensor | int, noise: Tensor | None = None,
                  generator: torch.Generator | None = None) -> Tensor:
-        """Eq. 7: ``x_t = sqrt(alpha_bar_t) x0 + sqrt(1 - alpha_bar_t) noise`` for ``x0 [B, ...]``, ``t [B]``."""
+        """Eq. 7: ``x_t = sqrt(alpha_bar_t) x0 + sqrt(1 - alpha_bar_t) noise`` for ``x0 [B, ...]``, ``t [B]``.
+
+        Taught in notebooks/01, section 3.
+        """
         if noise is None:
             noise = torch.randn(x0.shape, generator=generator, dtype=x0.dtype, device=x0.device)
         elif noise.shape != x0.shape:
@@ -279,51 +325,105 @@ class Diffusion:
             return eps
         return from_x0(target, x0, x_t, a, b)
 
-    def q_posterior(self, x0: Tensor, x_t: Tensor, t: Tensor | int) -> tuple[Tensor, Tensor, Tensor]:
-        """``(mean, variance, clipped log variance)`` of ``q(x_{t-1} | x_t, x_0)``; the last two are ``[B, 1, ..]``."""
+    def q_posterior(self, x0: Tensor, x_t: Tensor, t: Tensor | int) -> tuple[Tensor, Tensor]:
+        """``(mean, variance)`` of ``q(x_{t-1} | x_t, x_0)``; the variance is ``[B, 1, ..]`` (or a scalar).
+
+        ``mean = coef1_t x_0 + coef2_t x_t``, ``variance = beta_t (1 - alpha_bar_{t-1}) / (1 - alpha_bar_t)``
+        (derived by completing the square in notebooks/02, section 2).
+        """
         mean = self.gather("posterior_mean_coef1", t, x_t) * x0 + self.gather("posterior_mean_coef2", t, x_t) * x_t
-        return mean, self.gather("posterior_variance", t, x_t), self.gather("posterior_log_variance_clipped", t, x_t)
+        return mean, self.gather("posterior_variance", t, x_t)
 
     def snr(self, t: Tensor | int | None = None) -> Tensor:
         """Signal-to-noise ratio ``alpha_bar_t / (1 - alpha_bar_t)`` (float64), for all steps when ``t`` is None."""
         ratio = self.alphas_cumprod / (1 - self.alphas_cumprod)
         if t is None:
             return ratio
-        t = self._check_t(t)
+        t = self.check_timesteps(t)
         return ratio[t.cpu()] if isinstance(t, Tensor) else ratio[t]
 
     def sample_timesteps(self, batch: int, generator: torch.Generator | None = None, antithetic: bool = False,
                          device: torch.device | str | None = None) -> Tensor:
-        """Training timesteps ``[batch]`` (long): uniform, or antithetic pairs ``t`` and ``steps-1-t``."""
+        """Training timesteps ``[batch]`` (long): uniform, or antithetic pairs ``t`` and ``T-1-t``."""
         if not antithetic:
-            return torch.randint(0, self.steps, (batch,), generator=generator, device=device)
-        half = torch.randint(0, self.steps, ((batch + 1) // 2,), generator=generator, device=device)
-        return torch.cat([half, self.steps - 1 - half])[:batch]
+            return torch.randint(0, self.num_timesteps, (batch,), generator=generator, device=device)
+        half = torch.randint(0, self.num_timesteps, ((batch + 1) // 2,), generator=generator, device=device)
+        return torch.cat([half, self.num_timesteps - 1 - half])[:batch]
 
     # ----------------------------------------------------------------- timestep grids
 
-    def timesteps(self, steps: int, start: int | None = None) -> list[int]:
-        """A descending grid of ``steps`` evenly spaced timesteps from ``start`` (default: the last) down to 0."""
-        start = self.steps - 1 if start is None else self._check_t(int(start))
-        if not isinstance(steps, (int, np.integer)) or steps < 1:
-            raise SmlibError(f"steps must be a positive int, got {steps!r}")
-        grid = np.round(np.linspace(start, 0, min(int(steps), start + 1))).astype(int)
+    def timestep_grid(self, sampling_steps: int, start: int | None = None) -> list[int]:
+        """A descending grid of ``sampling_steps`` evenly spaced timesteps from ``start`` (default: the last) to 0."""
+        start = self.num_timesteps - 1 if start is None else self.check_timesteps(int(start))
+        if not isinstance(sampling_steps, (int, np.integer)) or sampling_steps < 1:
+            raise SmlibError(f"sampling_steps must be a positive int, got {sampling_steps!r}")
+        grid = np.round(np.linspace(start, 0, min(int(sampling_steps), start + 1))).astype(int)
         return [int(t) for t in grid]
 
     def _check_grid(self, timesteps: Sequence[int]) -> list[int]:
         grid = [int(t) for t in timesteps]
-        if not grid or any(b >= a for a, b in zip(grid, grid[1:])) or grid[0] >= self.steps or grid[-1] < 0:
-            raise SmlibError(f"timesteps must be a strictly descending list in [0, {self.steps - 1}], "
+        if (not grid or any(b >= a for a, b in zip(grid, grid[1:])) or grid[0] >= self.num_timesteps
+                or grid[-1] < 0):
+            raise SmlibError(f"timesteps must be a strictly descending list in [0, {self.num_timesteps - 1}], "
                              f"got {list(timesteps)[:8]}{'...' if len(grid) > 8 else ''}")
         return grid
 
     def start_step(self, t0: float | int) -> int:
-        """An SDEdit start level: a float in [0, 1] is a fraction of the chain, an int is a step."""
+        """An SDEdit start level: a float in [0, 1] is a fraction of the chain, an int is a timestep."""
         if isinstance(t0, (float, np.floating)) and 0.0 <= t0 <= 1.0:
-            return int(round(float(t0) * (self.steps - 1)))
-        if isinstance(t0, (int, np.integer)) and not isinstance(t0, bool) and 0 <= t0 < self.steps:
+            return int(round(float(t0) * (self.num_timesteps - 1)))
+        if isinstance(t0, (int, np.integer)) and not isinstance(t0, bool) and 0 <= t0 < self.num_timesteps:
             return int(t0)
-        raise SmlibError(f"t0 must be a float in [0, 1] or an int step in [0, {self.steps - 1}], got {t0!r}")
+        raise SmlibError(f"t0 must be a float in [0, 1] or an int timestep in [0, {self.num_timesteps - 1}], "
+                         f"got {t0!r}")
+
+    # ----------------------------------------------------------------- one step of each sampler
+
+    def ddpm_step(self, x_t: Tensor, t: int, x0_hat: Tensor, noise: Tensor | None = None,
+                  variance: str = "beta") -> Tensor:
+        """One ancestral step (Eq. 3) from ``x_t`` to ``x_{t-1}`` given the model's clean estimate.
+
+        ``x_{t-1} = mean + sigma_t z`` with ``mean`` the posterior mean of
+        ``q(x_{t-1} | x_t, x0_hat)`` and ``sigma_t^2 = beta_t`` (``variance="beta"``, the paper's) or
+        the posterior variance (``"posterior"``); at ``t = 0`` there is no noise and the result is
+        ``x0_hat``. With ``x0_hat`` from Eq. 8 the mean is Eq. 3's
+        ``(x_t - beta_t / sqrt(1 - alpha_bar_t) eps) / sqrt(alpha_t)``. Taught in notebooks/02, section 3.
+        """
+        if t == 0:
+            return x0_hat
+        mean, _ = self.q_posterior(x0_hat, x_t, t)
+        sigma = self._sigma[variance][t]
+        return mean if noise is None else mean + sigma * noise
+
+    def ddim_step(self, x_t: Tensor, t: int, t_next: int | None, x0_hat: Tensor, eta: float = 0.0,
+                  noise: Tensor | None = None) -> Tensor:
+        """One DDIM step (Song et al. 2020, Eq. 12) from ``x_t`` to ``x_s``, ``s = t_next`` (None: the clean end).
+
+        ``eps_hat = (x_t - sqrt(alpha_bar_t) x0_hat) / sqrt(1 - alpha_bar_t)`` is the noise that
+        ``x0_hat`` implies, ``sigma = eta sqrt((1 - alpha_bar_s) / (1 - alpha_bar_t)) sqrt(1 - alpha_bar_t / alpha_bar_s)``,
+        ``x_s = sqrt(alpha_bar_s) x0_hat + sqrt(1 - alpha_bar_s - sigma^2) eps_hat + sigma z``.
+        ``eta = 0`` is deterministic. Taught in notebooks/02, section 4.
+        """
+        alpha_bar = self._alpha_bar[t]
+        alpha_bar_next = self._alpha_bar[t_next] if t_next is not None else 1.0
+        eps_hat = (x_t - math.sqrt(alpha_bar) * x0_hat) / math.sqrt(1 - alpha_bar)
+        sigma = eta * math.sqrt((1 - alpha_bar_next) / (1 - alpha_bar) * (1 - alpha_bar / alpha_bar_next))
+        direction = math.sqrt(max(1 - alpha_bar_next - sigma**2, 0.0)) * eps_hat
+        x_next = math.sqrt(alpha_bar_next) * x0_hat + direction
+        return x_next + sigma * noise if sigma > 0 and noise is not None else x_next
+
+    def _renoise(self, x_s: Tensor, s: int | None, t: int, generator: torch.Generator | None) -> Tensor:
+        """Forward from level ``s`` (None: clean) up to level ``t``: ``q(x_t | x_s)`` (RePaint's jump back)."""
+        ratio = self._alpha_bar[t] / (self._alpha_bar[s] if s is not None else 1.0)
+        return math.sqrt(ratio) * x_s + math.sqrt(1 - ratio) * self._noise_like(x_s, generator)
+
+    def _hold_known(self, x: Tensor, s: int | None, inpaint: Inpainting | None,
+                    generator: torch.Generator | None) -> Tensor:
+        """Replace the known part of ``x`` (at level ``s``; None = clean) by the known values at that level."""
+        if inpaint is None:
+            return x
+        known = inpaint.known if s is None else self.q_sample(inpaint.known, s, generator=generator)
+        return torch.lerp(x, known, inpaint.mask)
 
     # ----------------------------------------------------------------- samplers
 
@@ -343,155 +443,165 @@ class Diffusion:
     def _noise_like(self, x: Tensor, generator: torch.Generator | None) -> Tensor:
         return torch.randn(x.shape, generator=generator, dtype=x.dtype, device=x.device)
 
+    def _x0_hat(self, model: Any, kind: str, x: Tensor, t: int, clip_x0: ClipX0,
+                cond: dict) -> tuple[Tensor, dict[str, Any]]:
+        """The model's clean estimate at ``(x, t)`` (clamped) and its ride-along heads."""
+        t_batch = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
+        prediction, heads = split_output(model(x, t_batch, **cond), kind, x)
+        a, b = math.sqrt(self._alpha_bar[t]), math.sqrt(1 - self._alpha_bar[t])
+        x0_hat = prediction if kind == "x0" else to_x0_eps(kind, prediction, x, a, b)[0]
+        return clamp_x0(x0_hat, clip_x0), heads
+
     @torch.no_grad()
     def ddpm_sample(self, model: Any, shape: Sequence[int] | None = None, *, x_T: Tensor | None = None,
                     generator: torch.Generator | None = None, variance: str = "beta",
-                    clip_x0: ClipX0 = DEFAULT_CLIP_X0, progress: bool = False, callback: Callback | None = None,
-                    device: torch.device | str | None = None, dtype: torch.dtype = torch.float32,
-                    **cond: Any) -> SampleResult:
-        """Ancestral DDPM sampling (Eq. 3) over the whole chain, one network call per step.
+                    clip_x0: ClipX0 = DEFAULT_CLIP_X0, inpaint: Inpainting | None = None, progress: bool = False,
+                    callback: Callback | None = None, device: torch.device | str | None = None,
+                    dtype: torch.dtype = torch.float32, **cond: Any) -> SampleResult:
+        """Ancestral DDPM sampling (Eq. 3) over the whole chain, one network call per timestep.
 
-        ``x_{t-1} = coef1_t x0_hat + coef2_t x_t + sigma_t z`` with ``x0_hat`` from the model
-        (clamped by ``clip_x0``) and ``sigma_t^2 = beta_t`` (``variance="beta"``, the paper's) or
-        the posterior variance (``"posterior"``); no noise at ``t = 0``. Without a clamp the mean
-        equals Eq. 3's ``(x_t - beta_t / sqrt(1 - alpha_bar_t) eps) / sqrt(alpha_t)``.
-        ``callback(t, x_{t-1}, x0_hat)`` runs after every step.
+        Each step is ``ddpm_step`` on the model's ``x0_hat`` (clamped by ``clip_x0``);
+        ``callback(t, x_{t-1}, x0_hat)`` runs after every step; ``inpaint`` holds part of the
+        sample fixed (``Inpainting``).
         """
         x = self._start_noise(model, shape, x_T, generator, device, dtype)
-        return self._ddpm_loop(model, x, self.steps - 1, variance, clip_x0, generator, progress, callback, cond)
+        return self._ddpm_loop(model, x, self.num_timesteps - 1, variance, clip_x0, generator, progress, callback,
+                               cond, inpaint)
 
     def _ddpm_loop(self, model, x: Tensor, start: int, variance: str, clip_x0: ClipX0, generator, progress: bool,
-                   callback: Callback | None, cond: dict) -> SampleResult:
+                   callback: Callback | None, cond: dict, inpaint: Inpainting | None = None) -> SampleResult:
         if variance not in ("beta", "posterior"):
             raise SmlibError(f"variance must be 'beta' or 'posterior', got {variance!r}")
-        kind = prediction_kind(model)
-        sigma = (self.betas if variance == "beta" else self.posterior_variance).sqrt().tolist()
-        coef1, coef2 = self.posterior_mean_coef1.tolist(), self.posterior_mean_coef2.tolist()
+        kind, clip_x0 = prediction_kind(model), check_clip_x0(clip_x0)
+        if inpaint is not None:
+            inpaint.check(x)
         grid = list(range(start, -1, -1))
         heads: dict[str, Any] = {}
         for t in tqdm(grid, desc="DDPM", disable=not progress, leave=False):
-            t_batch = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
-            prediction, heads = split_output(model(x, t_batch, **cond), kind, x)
-            x0_hat = clamp_x0(to_x0_eps(kind, prediction, x, self._a[t], self._b[t])[0], clip_x0)
-            if t > 0:
-                x = lincomb(coef1[t], x0_hat, coef2[t], x).add_(self._noise_like(x, generator), alpha=sigma[t])
-            else:  # coef1 = 1, coef2 = 0 and no noise: the sample is the last x0_hat
-                x = x0_hat
+            x_t = x
+            for repeat in range(1 + (inpaint.resample if inpaint is not None and t > 0 else 0)):
+                if repeat:  # RePaint: noise the result back up one level and redo the step
+                    x_t = self._renoise(x, t - 1, t, generator)
+                x0_hat, heads = self._x0_hat(model, kind, x_t, t, clip_x0, cond)
+                noise = self._noise_like(x_t, generator) if t > 0 else None
+                x = self._hold_known(self.ddpm_step(x_t, t, x0_hat, noise, variance), t - 1 if t else None,
+                                     inpaint, generator)
             if callback is not None:
                 callback(t, x, x0_hat)
         return SampleResult(x, heads, grid)
 
     @torch.no_grad()
-    def ddim_sample(self, model: Any, shape: Sequence[int] | None = None, *, steps: int = 50,
+    def ddim_sample(self, model: Any, shape: Sequence[int] | None = None, *, sampling_steps: int = 50,
                     timesteps: Sequence[int] | None = None, eta: float = 0.0, x_T: Tensor | None = None,
                     generator: torch.Generator | None = None, clip_x0: ClipX0 = DEFAULT_CLIP_X0,
-                    progress: bool = False, callback: Callback | None = None,
+                    inpaint: Inpainting | None = None, progress: bool = False, callback: Callback | None = None,
                     device: torch.device | str | None = None, dtype: torch.dtype = torch.float32,
                     **cond: Any) -> SampleResult:
-        """DDIM sampling (Song et al. 2020) on ``steps`` evenly spaced timesteps, or on the given
-        descending ``timesteps``; ``eta=0`` is deterministic, ``eta=1`` is DDPM-like.
+        """DDIM sampling (Song et al. 2020) on ``sampling_steps`` evenly spaced timesteps, or on the
+        given descending ``timesteps``; ``eta=0`` is deterministic, ``eta=1`` is DDPM-like.
 
-        The current ``x_t`` is what the model sees at every step (the reference fed it the
-        initial noise, bug B4). From ``t`` to the next grid point ``s`` (``alpha_bar = 1`` after the last):
-        ``x_s = sqrt(alpha_bar_s) x0_hat + sqrt(1 - alpha_bar_s - sigma^2) eps_hat + sigma z``.
-        A clamped ``x0_hat`` also re-derives ``eps_hat``, so the step stays consistent with ``x_t``.
+        Each step is ``ddim_step`` on the model's ``x0_hat`` at the current ``x_t`` (the reference
+        fed the model the initial noise at every step, bug B4). A clamped ``x0_hat`` also
+        re-derives ``eps_hat``, so the step stays consistent with ``x_t``. ``inpaint`` holds part
+        of the sample fixed (``Inpainting``).
         """
-        grid = self._check_grid(timesteps) if timesteps is not None else self.timesteps(steps)
+        grid = self._check_grid(timesteps) if timesteps is not None else self.timestep_grid(sampling_steps)
         x = self._start_noise(model, shape, x_T, generator, device, dtype)
-        return self._ddim_loop(model, x, grid, eta, clip_x0, generator, progress, callback, cond)
+        return self._ddim_loop(model, x, grid, eta, clip_x0, generator, progress, callback, cond, inpaint)
 
     def _ddim_loop(self, model, x: Tensor, grid: list[int], eta: float, clip_x0: ClipX0, generator,
-                   progress: bool, callback: Callback | None, cond: dict) -> SampleResult:
+                   progress: bool, callback: Callback | None, cond: dict,
+                   inpaint: Inpainting | None = None) -> SampleResult:
         if eta < 0:
             raise SmlibError(f"eta must be >= 0, got {eta}")
-        kind = prediction_kind(model)
+        kind, clip_x0 = prediction_kind(model), check_clip_x0(clip_x0)
+        if inpaint is not None:
+            inpaint.check(x)
         heads: dict[str, Any] = {}
         for i in tqdm(range(len(grid)), desc="DDIM", disable=not progress, leave=False):
-            t = grid[i]
-            a, b, alpha_bar = self._a[t], self._b[t], self._alpha_bar[t]
-            alpha_bar_next = self._alpha_bar[grid[i + 1]] if i + 1 < len(grid) else 1.0  # 1 = clean
-            t_batch = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
-            prediction, heads = split_output(model(x, t_batch, **cond), kind, x)
-            x0_hat = prediction if kind == "x0" else to_x0_eps(kind, prediction, x, a, b)[0]
-            if clip_x0 is not None:
-                x0_hat = clamp_x0(x0_hat, clip_x0)
-            sigma = eta * math.sqrt((1 - alpha_bar_next) / (1 - alpha_bar) * (1 - alpha_bar / alpha_bar_next))
-            eps_weight = math.sqrt(max(1 - alpha_bar_next - sigma**2, 0.0))
-            # sqrt(abar') x0 + w eps with eps = (x_t - a x0) / b, folded into one combination of x0 and x_t
-            x_next = lincomb(math.sqrt(alpha_bar_next) - eps_weight * a / b, x0_hat, eps_weight / b, x)
-            x = x_next.add_(self._noise_like(x, generator), alpha=sigma) if sigma > 0 else x_next
+            t, t_next = grid[i], (grid[i + 1] if i + 1 < len(grid) else None)
+            x_t = x
+            for repeat in range(1 + (inpaint.resample if inpaint is not None and t_next is not None else 0)):
+                if repeat:  # RePaint: noise the result back up to level t and redo the step
+                    x_t = self._renoise(x, t_next, t, generator)
+                x0_hat, heads = self._x0_hat(model, kind, x_t, t, clip_x0, cond)
+                noise = self._noise_like(x_t, generator) if eta > 0 and t_next is not None else None
+                x = self._hold_known(self.ddim_step(x_t, t, t_next, x0_hat, eta, noise), t_next, inpaint, generator)
             if callback is not None:
                 callback(t, x, x0_hat)
         return SampleResult(x, heads, list(grid))
 
     @torch.no_grad()
-    def ddim_invert(self, model: Any, x0: Tensor, steps: int = 50, *, timesteps: Sequence[int] | None = None,
-                    refine: int = 0, progress: bool = False, **cond: Any) -> Tensor:
+    def ddim_invert(self, model: Any, x0: Tensor, sampling_steps: int = 50, *,
+                    timesteps: Sequence[int] | None = None, refine: int = 0, progress: bool = False,
+                    **cond: Any) -> Tensor:
         """Deterministic DDIM inversion: run the eta=0 steps of ``ddim_sample`` backwards, clean -> noise.
 
-        Give the same ``steps`` / ``timesteps`` to ``ddim_sample(x_T=...)`` to reconstruct ``x0``.
-        The step from ``x_s`` up to grid point ``t`` needs ``eps(x_t, t)``, which depends on the
-        unknown ``x_t``; it starts from the usual approximation ``eps(x_s, t)`` (exact in the
+        Give the same ``sampling_steps`` / ``timesteps`` to ``ddim_sample(x_T=...)`` to reconstruct
+        ``x0``. The step from ``x_s`` up to grid point ``t`` needs ``eps(x_t, t)``, which depends on
+        the unknown ``x_t``; it starts from the usual approximation ``eps(x_s, t)`` (exact in the
         limit of many steps) and ``refine`` fixed-point iterations re-evaluate it at the latest
         ``x_t``, making the inversion match the sampler more closely (one network call each).
         Returns the noise ``x_T`` at the largest timestep of the grid, shaped like ``x0``.
         """
-        grid = self._check_grid(timesteps) if timesteps is not None else self.timesteps(steps)
+        grid = self._check_grid(timesteps) if timesteps is not None else self.timestep_grid(sampling_steps)
         kind = prediction_kind(model)
         x_s, alpha_bar_s = x0, 1.0
         for t in tqdm(grid[::-1], desc="DDIM inversion", disable=not progress, leave=False):
             t_batch = torch.full((x_s.shape[0],), t, dtype=torch.long, device=x_s.device)
+            a, b = math.sqrt(self._alpha_bar[t]), math.sqrt(1 - self._alpha_bar[t])
             x_t = x_s
             for _ in range(1 + refine):
                 prediction, _ = split_output(model(x_t, t_batch, **cond), kind, x_t)
-                eps_hat = to_x0_eps(kind, prediction, x_t, self._a[t], self._b[t])[1]
-                a_s, b_s = math.sqrt(alpha_bar_s), math.sqrt(1 - alpha_bar_s)
-                x0_hat = lincomb(1 / a_s, x_s, -b_s / a_s, eps_hat)  # Eq. 8 at the level of x_s
-                x_t = lincomb(self._a[t], x0_hat, self._b[t], eps_hat)
+                eps_hat = to_x0_eps(kind, prediction, x_t, a, b)[1]
+                x0_hat = (x_s - math.sqrt(1 - alpha_bar_s) * eps_hat) / math.sqrt(alpha_bar_s)  # Eq. 8 at x_s
+                x_t = a * x0_hat + b * eps_hat
             x_s, alpha_bar_s = x_t, self._alpha_bar[t]
         return x_s
 
     @torch.no_grad()
     def style_transfer(self, model: Any, x0: Tensor, t0: float | int = 0.5, *, sampler: str = "ddim",
-                       steps: int = 50, eta: float = 0.0, source: dict[str, Any] | None = None,
+                       sampling_steps: int = 50, eta: float = 0.0, source: dict[str, Any] | None = None,
                        refine: int = 0, noise: Tensor | None = None, generator: torch.Generator | None = None,
-                       clip_x0: ClipX0 = DEFAULT_CLIP_X0, progress: bool = False,
+                       clip_x0: ClipX0 = DEFAULT_CLIP_X0, inpaint: Inpainting | None = None, progress: bool = False,
                        callback: Callback | None = None, **cond: Any) -> SampleResult:
         """Re-style real clips ``x0`` by denoising them under new labels ``cond`` (e.g. ``style=``, ``content=``).
 
         SDEdit (Meng et al. 2021): noise ``x0`` to the level ``t0`` (a fraction of the chain in
-        [0, 1], or an int step) with Eq. 7, then denoise from there with ``sampler``. Larger
-        ``t0`` keeps less of the source. ``steps`` counts DDIM steps over the *whole* chain, so a
-        partial chain takes proportionally fewer; DDPM always walks every step from ``t0``.
+        [0, 1], or an int timestep) with Eq. 7, then denoise from there with ``sampler``. Larger
+        ``t0`` keeps less of the source. ``sampling_steps`` counts DDIM steps over the *whole*
+        chain, so a partial chain takes proportionally fewer; DDPM always walks every step from ``t0``.
 
         With ``source`` (the source clip's labels, e.g. ``dict(style=s, content=c)``) the clip is
         instead DDIM-inverted under the source labels up to ``t0`` (deterministic, ``sampler="ddim"``)
         and regenerated under the target labels: with ``t0=1.0`` and the same labels it reconstructs
-        (``refine`` as in ``ddim_invert``).
+        (``refine`` as in ``ddim_invert``). Taught in notebooks/06, section 3.
         """
         start = self.start_step(t0)
         if sampler == "ddpm":
             if source is not None:
                 raise SmlibError("inversion-based transfer (source=...) needs sampler='ddim'")
             x_t = self.q_sample(x0, start, noise, generator)
-            return self._ddpm_loop(model, x_t, start, "beta", clip_x0, generator, progress, callback, cond)
+            return self._ddpm_loop(model, x_t, start, "beta", clip_x0, generator, progress, callback, cond, inpaint)
         if sampler != "ddim":
             raise SmlibError(f"sampler must be 'ddim' or 'ddpm', got {sampler!r}")
-        grid = self.timesteps(max(1, round(steps * (start + 1) / self.steps)), start)
+        grid = self.timestep_grid(max(1, round(sampling_steps * (start + 1) / self.num_timesteps)), start)
         if source is not None:
             x_t = self.ddim_invert(model, x0, timesteps=grid, refine=refine, progress=progress, **source)
         else:
             x_t = self.q_sample(x0, start, noise, generator)
-        return self._ddim_loop(model, x_t, grid, eta, clip_x0, generator, progress, callback, cond)
+        return self._ddim_loop(model, x_t, grid, eta, clip_x0, generator, progress, callback, cond, inpaint)
 
 
 # --------------------------------------------------------------------------- guidance
 
 
 def drop_labels(style: Tensor, content: Tensor, p_style: float, p_content: float,
-                generator: torch.Generator | None = None, null_style: int = NULL_STYLE,
-                null_content: int = NULL_CONTENT) -> tuple[Tensor, Tensor]:
-    """Training-time conditioning dropout: each label becomes its null label with probability ``p``."""
+                generator: torch.Generator | None, null_style: int, null_content: int) -> tuple[Tensor, Tensor]:
+    """Training-time conditioning dropout: each label becomes its null label with probability ``p``.
+
+    Taught in notebooks/02, section 6.
+    """
     for name, p in (("p_style", p_style), ("p_content", p_content)):
         if not 0.0 <= p <= 1.0:
             raise SmlibError(f"{name} must be a probability in [0, 1], got {p}")
@@ -501,6 +611,15 @@ def drop_labels(style: Tensor, content: Tensor, p_style: float, p_content: float
             torch.where(drop_content, torch.full_like(content, null_content), content))
 
 
+def null_labels(model: Any) -> tuple[int, int]:
+    """The ``(null_style, null_content)`` labels a model was trained with (its attributes)."""
+    try:
+        return int(model.null_style), int(model.null_content)
+    except AttributeError:
+        raise SmlibError(f"{type(model).__name__} does not say its null labels (null_style, null_content); "
+                         "pass them explicitly") from None
+
+
 class ClassifierFreeGuidance(nn.Module):
     """Classifier-free guidance (Ho & Salimans 2022) with separate style and content scales.
 
@@ -508,15 +627,20 @@ class ClassifierFreeGuidance(nn.Module):
     ``p_c`` is the prediction under both labels and a "no" branch swaps in the null label. The
     branches with a nonzero scale go through the model as one batch; with both scales 0 this is
     exactly the conditional model. Guidance is linear, so it is the same in eps, x0 or v form;
-    ride-along heads come from the conditional branch.
+    ride-along heads come from the conditional branch. The null labels default to the model's
+    own (``null_labels``). Taught in notebooks/02, section 6.
     """
 
     def __init__(self, model: Any, style_scale: float = 0.0, content_scale: float = 0.0,
-                 null_style: int = NULL_STYLE, null_content: int = NULL_CONTENT):
+                 null_style: int | None = None, null_content: int | None = None):
         super().__init__()
         self.model = model
         self.style_scale, self.content_scale = float(style_scale), float(content_scale)
-        self.null_style, self.null_content = null_style, null_content
+        if null_style is None or null_content is None:
+            own_style, own_content = null_labels(model)
+            null_style = own_style if null_style is None else null_style
+            null_content = own_content if null_content is None else null_content
+        self.null_style, self.null_content = int(null_style), int(null_content)
 
     @property
     def prediction(self) -> str:
@@ -561,77 +685,10 @@ class ClassifierFreeGuidance(nn.Module):
         return guided
 
 
-# --------------------------------------------------------------------------- teaching helper
+def __getattr__(name: str) -> Any:
+    """``GaussianMixtureDenoiser`` lived here before ``smlib.toy``; it is still importable from here."""
+    if name == "GaussianMixtureDenoiser":
+        from smlib.toy import GaussianMixtureDenoiser
 
-
-class GaussianMixtureDenoiser:
-    """The exact denoiser for data from a Gaussian mixture with diagonal covariances.
-
-    ``p(x0) = sum_k w_k N(mu_k, diag(std_k^2))`` on vectors ``[D]``, with ``means [K, D]`` and
-    ``stds`` broadcastable to ``[K, D]``. Under Eq. 7,
-    ``x_t | k ~ N(a mu_k, a^2 std_k^2 + b^2)``, so ``E[x0 | x_t]`` is the responsibility-weighted
-    sum of per-component Gaussian posteriors: a perfectly trained network, for checking samplers.
-
-    Optional ``labels [K, 2]`` give each component a ``(style, content)``; then calls with
-    ``style=`` / ``content=`` (LongTensor ``[B]``) condition on them, and a null label marginalises
-    that label out, as a classifier-free-guidance model would.
-    """
-
-    def __init__(self, diffusion: Diffusion, means: Any, stds: Any = 1.0, weights: Any = None,
-                 labels: Any = None, prediction: str = "eps", null_style: int = NULL_STYLE,
-                 null_content: int = NULL_CONTENT):
-        self.diffusion = diffusion
-        self.means = torch.atleast_2d(torch.as_tensor(means, dtype=torch.float64))
-        k, d = self.means.shape
-        self.stds = torch.as_tensor(stds, dtype=torch.float64).broadcast_to(k, d).clone()
-        w = torch.ones(k, dtype=torch.float64) if weights is None else torch.as_tensor(weights, dtype=torch.float64)
-        if w.shape != (k,) or (w < 0).any() or (self.stds <= 0).any():
-            raise SmlibError(f"need {k} non-negative weights and positive stds for {k} components")
-        self.weights = w / w.sum()
-        self.labels = None if labels is None else torch.as_tensor(labels, dtype=torch.long).reshape(k, 2)
-        if prediction not in PREDICTIONS:
-            raise SmlibError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
-        self.prediction = prediction
-        self.null_style, self.null_content = null_style, null_content
-
-    def _log_weights(self, batch: int, style: Tensor | None, content: Tensor | None) -> Tensor:
-        """Per-sample log mixture weights ``[B, K]`` after conditioning on the labels."""
-        log_w = self.weights.log().expand(batch, -1)
-        if self.labels is None or (style is None and content is None):
-            return log_w
-        keep = torch.ones(batch, len(self.weights), dtype=torch.bool)
-        for column, value, null in ((0, style, self.null_style), (1, content, self.null_content)):
-            if value is not None:
-                value = value.cpu().reshape(-1, 1)
-                keep &= (value == null) | (self.labels[:, column] == value)
-        if not keep.any(1).all():
-            bad = int((~keep.any(1)).nonzero()[0])
-            raise SmlibError(f"no mixture component has style={None if style is None else int(style[bad])}, "
-                             f"content={None if content is None else int(content[bad])}")
-        return log_w.masked_fill(~keep, -math.inf)
-
-    def posterior_mean(self, x_t: Tensor, t: Tensor, style: Tensor | None = None,
-                       content: Tensor | None = None) -> Tensor:
-        """``E[x0 | x_t]`` ``[B, D]`` for ``x_t [B, D]``, ``t [B]``."""
-        if x_t.dim() != 2 or x_t.shape[1] != self.means.shape[1]:
-            raise SmlibError(f"x_t must be [B, {self.means.shape[1]}], got {tuple(x_t.shape)}")
-        x = x_t.detach().to(torch.float64).cpu()
-        a, b = (c.reshape(-1, 1, 1) for c in self.diffusion._ab(t, x[:, :1]))
-        var = a**2 * self.stds**2 + b**2                                  # [B, K, D]
-        diff = x[:, None, :] - a * self.means                             # [B, K, D]
-        log_like = -0.5 * (diff**2 / var + torch.log(2 * math.pi * var)).sum(-1)
-        resp = torch.softmax(self._log_weights(len(x), style, content) + log_like, dim=1)  # [B, K]
-        component_means = self.means + a * self.stds**2 / var * diff      # E[x0 | x_t, k]
-        return (resp[..., None] * component_means).sum(1).to(dtype=x_t.dtype, device=x_t.device)
-
-    def __call__(self, x_t: Tensor, t: Tensor, style: Tensor | None = None, content: Tensor | None = None) -> Tensor:
-        x0 = self.posterior_mean(x_t, t, style, content)
-        return from_x0(self.prediction, x0, x_t, *self.diffusion._ab(t, x_t))
-
-    def sample(self, n: int, generator: torch.Generator | None = None, style: Tensor | None = None,
-               content: Tensor | None = None) -> Tensor:
-        """``n`` exact draws ``[n, D]`` (float64) from the (conditioned) mixture."""
-        probs = self._log_weights(n, style, content).exp()
-        k = torch.multinomial(probs, 1, generator=generator).squeeze(1)
-        noise = torch.randn(n, self.means.shape[1], generator=generator, dtype=torch.float64)
-        return self.means[k] + self.stds[k] * noise
+        return GaussianMixtureDenoiser
+    raise AttributeError(f"module 'smlib.diffusion' has no attribute {name!r}")

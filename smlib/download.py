@@ -9,7 +9,7 @@ Three sources:
 - a local copy: ``copy_from_dir(src, dest)``.
 
 Command line: ``python -m smlib.download --dest DIR [--zip Z | --from-dir D | --base-url U]``
-(``data_scripts/get_xia.py`` is the same command).
+(``data_scripts/get_xia.py`` in a source checkout is the same command).
 """
 
 from __future__ import annotations
@@ -117,9 +117,8 @@ def download_subset(
             part.unlink(missing_ok=True)
     if failures:
         raise DataError(
-            f"{len(failures)} of 56 Xia files could not be fetched into {dest}:\n  "
-            + "\n  ".join(failures)
-            + "\nSet SMLIB_XIA_URL / --base-url to a mirror, or use --from-dir / --zip."
+            f"{len(failures)} of {len(checksums())} Xia files could not be fetched into {dest} (the first: "
+            f"{failures[0]}); set SMLIB_XIA_URL / --base-url to a mirror, or use --from-dir / --zip."
         )
     return dest
 

@@ -23,8 +23,9 @@ Reference quirks kept on purpose, so that the features match the reference bit f
 - **Knees and elbows, not hips and shoulders**, give the facing direction (the reference
   config names chosen joints 2, 6, 14, 18 "hips" and "shoulders"; they are LeftLeg, RightLeg,
   LeftForeArm, RightForeArm).
-- **No quaternion sign canonicalisation**: q and -q both occur, as the Euler conversion gives
-  them (0-18 hemisphere flips per clip); see ``smlib.postprocess.fix_quaternion_signs``.
+- **No quaternion sign canonicalisation** (B19): q and -q both occur, as the Euler conversion
+  gives them (0-18 hemisphere flips per clip); training windows fix them
+  (``smlib.windows.continuous_quaternion_signs``).
 - **Residual yaw**: the root channel is ``q_face * q_root`` with a *smoothed* facing, so it
   keeps a few degrees of yaw (3.5 deg on average).
 - **Absolute root channels**: x, y, z and yaw are absolute values, not velocities.
@@ -41,13 +42,9 @@ from .errors import DataError
 from .kinematics import forward_kinematics
 from .rotations import quat_between, quat_mul, quat_normalize, yaw_quat
 
-N_FEATURES = 132
-N_MOTION = 128  # channels 0-127: rotations + root; 128-131 are the contacts
-ROTATION_CHANNELS = slice(0, 124)
-ROOT_CHANNELS = slice(124, 128)  # x, y, z, yaw
-POSITION_CHANNELS = slice(124, 127)
-YAW_CHANNEL = 127
-CONTACT_CHANNELS = slice(128, 132)
+from .layout import (  # noqa: F401  (the layout is smlib.layout's; these names are re-exported)
+    CONTACT_CHANNELS, N_FEATURES, N_MOTION, POSITION_CHANNELS, ROOT_CHANNELS, ROTATION_CHANNELS, YAW_CHANNEL,
+)
 
 CONTACT_THRESHOLD = 0.05  # squared BVH units per 30-fps frame
 FACING_SIGMA = 20.0  # frames

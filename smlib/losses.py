@@ -22,7 +22,10 @@ from torch import Tensor
 from smlib.config import dataclass_from_dict
 from smlib.errors import SmlibError
 
-TERMS = ("noise", "foot", "root", "adversarial", "velocity", "acceleration")
+#: Eq. 12's terms, in the order the trainer logs them.
+TERMS = ("noise", "root", "foot", "velocity", "acceleration", "adversarial")
+#: Terms that need the multi-task heads.
+HEAD_TERMS = ("root", "foot")
 
 
 def _same_shape(pred: Tensor, target: Tensor, name: str) -> None:
@@ -30,15 +33,20 @@ def _same_shape(pred: Tensor, target: Tensor, name: str) -> None:
         raise SmlibError(f"{name}: prediction {tuple(pred.shape)} and target {tuple(target.shape)} differ")
 
 
-def noise_loss(pred: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
+def noise_loss(pred: Tensor, target: Tensor, mask: Tensor | None = None, weight: Tensor | None = None) -> Tensor:
     """Eq. 4: ``mean ||target - pred||^2``, the DDPM objective.
 
-    The same function serves every parameterisation: ``target`` is eps, x0 or v. ``mask``
-    (broadcastable to ``pred``, e.g. ``[B, 1, T]`` for padded frames) keeps the elements where
-    it is nonzero; the mean is over the kept elements only.
+    The same function serves every parameterisation: ``target`` is eps, x0 or v. ``weight``
+    (broadcastable, e.g. ``[B, 1, 1]``) scales each clip's squared error: a preconditioned model's
+    ``1 / c_out^2`` (``Denoiser.loss_weight``) turns its x0 error into the error of the network's
+    own output. ``mask`` (broadcastable to ``pred``, e.g. ``[B, 1, T]`` for padded frames) keeps
+    the elements where it is nonzero; the mean is over the kept elements only.
+    Taught in notebooks/04, section 1.
     """
     _same_shape(pred, target, "noise_loss")
     squared = (pred - target).square()
+    if weight is not None:
+        squared = squared * weight
     if mask is None:
         return squared.mean()
     weight = torch.broadcast_to(mask.to(squared.dtype), squared.shape)
@@ -185,8 +193,11 @@ class LossWeights:
             raise SmlibError(f"unknown loss term {term!r}; expected one of {TERMS}")
         return switch.get(term, True)
 
-    def active_terms(self) -> tuple[str, ...]:
-        return tuple(term for term in TERMS if self.enabled(term))
+    def active_terms(self, multitask: bool = True) -> tuple[str, ...]:
+        """The terms a trainer computes, in ``TERMS`` order: the noise term, and every other term
+        that is switched on with a nonzero weight (the root and foot terms need the heads)."""
+        return tuple(term for term in TERMS if term == "noise" or (
+            self.enabled(term) and getattr(self, term) > 0 and (multitask or term not in HEAD_TERMS)))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -30,11 +30,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from smlib.config import dataclass_from_dict
+from smlib.diffusion import PREDICTIONS, Diffusion, _host_checks
 from smlib.errors import SmlibError
+from smlib.layout import N_CONTACT, N_ROOT
 
-PREDICTIONS = ("eps", "x0", "v")
-ROOT_CHANNELS = 4  # root x, y (height), z, yaw
-CONTACT_CHANNELS = 4  # left ankle, left toe, right ankle, right toe
+PRECONDITIONINGS = ("none", "edm")
 
 
 #: The simpler network of the Findlay et al. (2022) baseline: no heads, no attention.
@@ -69,7 +69,9 @@ class ModelConfig:
     time_dim: int = 128  # sinusoidal timestep features
     cond_dim: int = 256  # width of the time + style + content conditioning vector
     head_width: int = 32  # hidden width of the root and contact heads
-    skip_kernel: int = 9  # taps of the per-channel temporal filter on x_t (1 = a plain gain)
+    skip_kernel: int = 9  # taps of the per-channel temporal filter on x_t (1 = a plain gain, 0 = none)
+    preconditioning: str = "none"  # "none" | "edm": c_skip, c_out, c_in of Karras et al. (2022)
+    sigma_data: float = 1.0  # EDM's data std (z-scores: 1)
     root_velocity: bool = True  # the root head also predicts per-frame root steps
     norm_groups: int = 8
     dropout: float = 0.0
@@ -95,8 +97,15 @@ class ModelConfig:
             if (self.width * self.width_mult[level]) % self.n_heads:
                 raise SmlibError(f"level {level} width {self.width * self.width_mult[level]} "
                                  f"not divisible by n_heads={self.n_heads}")
-        if self.skip_kernel < 1 or self.skip_kernel % 2 == 0:
-            raise SmlibError(f"ModelConfig.skip_kernel={self.skip_kernel}; expected an odd number >= 1")
+        if self.skip_kernel < 0 or (self.skip_kernel and self.skip_kernel % 2 == 0):
+            raise SmlibError(f"ModelConfig.skip_kernel={self.skip_kernel}; expected 0 (none) or an odd number >= 1")
+        if self.preconditioning not in PRECONDITIONINGS:
+            raise SmlibError(f"ModelConfig.preconditioning={self.preconditioning!r}; expected one of {PRECONDITIONINGS}")
+        if self.preconditioning != "none" and self.prediction != "x0":
+            raise SmlibError(f"ModelConfig.preconditioning={self.preconditioning!r} makes the network output x0; "
+                             f"set prediction='x0' (got {self.prediction!r})")
+        if not self.sigma_data > 0:
+            raise SmlibError(f"ModelConfig.sigma_data={self.sigma_data}; expected a positive number")
         if self.time_dim % 2:
             raise SmlibError(f"ModelConfig.time_dim={self.time_dim}; expected an even number")
 
@@ -249,12 +258,23 @@ class Denoiser(nn.Module):
       ``Normalizer.integrate_root``, which turns root and steps into a smooth trajectory).
 
     ``style`` / ``content`` may be None, meaning the null label (unconditional).
+
+    **Preconditioning** (``cfg.preconditioning="edm"``, Karras et al. 2022): the network ``F``
+    sees ``c_in x_t`` and the output is ``x0_hat = c_skip x_t + c_out F``, with the coefficients
+    of ``preconditioning`` (which needs the noise schedule: pass ``diffusion``). As the noise
+    vanishes ``c_skip -> 1`` and ``c_out -> 0``, so the estimate tends to the input itself: a
+    model that can copy a clean clip by construction. Taught in notebooks/03, section 4.
     """
 
-    def __init__(self, cfg: ModelConfig):
+    def __init__(self, cfg: ModelConfig, diffusion: Diffusion | None = None):
         super().__init__()
         self.cfg = cfg
         self.prediction = cfg.prediction  # read by the samplers
+        self.null_style, self.null_content = cfg.null_style, cfg.null_content  # read by guidance
+        if cfg.preconditioning != "none":
+            if diffusion is None:
+                raise SmlibError("a preconditioned Denoiser needs the noise schedule: Denoiser(cfg, diffusion)")
+            self.register_buffer("alphas_cumprod", diffusion.alphas_cumprod.float(), persistent=False)
         widths = [cfg.width * m for m in cfg.width_mult]
         self.time_mlp = nn.Sequential(
             nn.Linear(cfg.time_dim, cfg.cond_dim), nn.SiLU(), nn.Linear(cfg.cond_dim, cfg.cond_dim)
@@ -284,15 +304,34 @@ class Denoiser(nn.Module):
         self.out_norm = _group_norm(widths[0], cfg.norm_groups)
         self.prediction_head = _zero(nn.Conv1d(widths[0], cfg.n_channels, 3, padding=1))
         # Denoising C = 104 independent channels is full-rank work that a 32-wide trunk cannot
-        # carry. A per-channel temporal filter on x_t, its taps set by the step and labels, does
-        # the linear part (at t ~ 0 the identity, at larger t a Wiener-like smoother of each
-        # channel); the trunk adds the structured correction. With one tap it is a per-channel
-        # gain, like the c_skip of Karras et al. (2022).
-        self.input_filter = _zero(nn.Linear(cfg.cond_dim, cfg.n_channels * cfg.skip_kernel))
+        # carry. A per-channel temporal filter on the input, its taps set by the step and labels,
+        # does the linear part (decision D6); the trunk adds the structured correction.
+        if cfg.skip_kernel:
+            self.input_filter = _zero(nn.Linear(cfg.cond_dim, cfg.n_channels * cfg.skip_kernel))
         if cfg.multitask:
-            root_outputs = ROOT_CHANNELS * (2 if cfg.root_velocity else 1)
+            root_outputs = N_ROOT * (2 if cfg.root_velocity else 1)
             self.root_head = _head(widths[0], cfg.head_width, root_outputs)
-            self.contact_head = _head(widths[0], cfg.head_width, CONTACT_CHANNELS)
+            self.contact_head = _head(widths[0], cfg.head_width, N_CONTACT)
+
+    def preconditioning(self, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """EDM's ``(c_skip, c_out, c_in)`` ``[B, 1, 1]`` at timesteps ``t [B]`` of the VP chain.
+
+        With ``x_t = a x_0 + b eps`` the EDM noise level is ``sigma = b / a`` on ``x_t / a``; in
+        terms of ``x_t`` and ``s = sigma_data``: ``c_in = 1 / sqrt(b^2 + a^2 s^2)``,
+        ``c_skip = a s^2 c_in^2``, ``c_out = b s c_in``. With ``s = 1`` they are ``(a, b, 1)``: the
+        estimate is ``a x_t + b F``, the v-parameterisation with ``F = -v``.
+        """
+        alpha_bar = self.alphas_cumprod[t].reshape(-1, 1, 1)
+        a, b, s = alpha_bar.sqrt(), (1 - alpha_bar).sqrt(), self.cfg.sigma_data
+        c_in = (b**2 + a**2 * s**2).rsqrt()
+        return a * s**2 * c_in**2, b * s * c_in, c_in
+
+    def loss_weight(self, t: Tensor) -> Tensor | None:
+        """Per-clip weight ``[B, 1, 1]`` of the squared x0 error that makes Eq. 4 a loss on ``F``:
+        ``1 / c_out^2`` when preconditioned (EDM's lambda), None (uniform) otherwise."""
+        if self.cfg.preconditioning == "none":
+            return None
+        return self.preconditioning(t)[1].pow(-2)
 
     def condition(self, t: Tensor, style: Tensor | None, content: Tensor | None) -> Tensor:
         """The FiLM conditioning vector ``[B, cond_dim]`` from step and labels (None = null label)."""
@@ -313,9 +352,14 @@ class Denoiser(nn.Module):
         if t.shape != (B,):
             raise SmlibError(f"t has shape {tuple(t.shape)}; expected [{B}] (one step per clip)")
         cond = self.condition(t, style, content)
+        if self.cfg.preconditioning != "none":
+            c_skip, c_out, c_in = self.preconditioning(t)
+            x_in = c_in * x_t
+        else:
+            x_in = x_t
 
         pad = -T % self.cfg.time_multiple
-        x_padded = F.pad(x_t, (0, pad), mode="replicate") if pad else x_t
+        x_padded = F.pad(x_in, (0, pad), mode="replicate") if pad else x_in
         h = self.stem(x_padded)
         skips = []
         for stage, downsample in zip(self.down, self.downsample):
@@ -330,14 +374,19 @@ class Denoiser(nn.Module):
             h = stage(torch.cat([h, skip], dim=1), cond)
         h = F.silu(self.out_norm(h))
 
-        out = {self.prediction: self.prediction_head(h) + self.filter_input(x_padded, cond)}
+        main = self.prediction_head(h)[..., :T]
+        if self.cfg.skip_kernel:
+            main = main + self.filter_input(x_in, cond)
+        if self.cfg.preconditioning != "none":
+            main = c_skip * x_t + c_out * main
+        out = {self.prediction: main}
         if self.cfg.multitask:
             root = self.root_head(h)
-            out["root"] = root[:, :ROOT_CHANNELS]
-            out["contacts"] = self.contact_head(h)
+            out["root"] = root[:, :N_ROOT, :T]
+            out["contacts"] = self.contact_head(h)[..., :T]
             if self.cfg.root_velocity:  # frame t holds the step from t - 1 to t
-                out["root_velocity"] = root[:, ROOT_CHANNELS:, 1:T]
-        return {key: value[..., :T] for key, value in out.items()}
+                out["root_velocity"] = root[:, N_ROOT:, 1:T]
+        return out
 
     def filter_input(self, x: Tensor, cond: Tensor) -> Tensor:
         """The skip path: each channel of ``x [B, C, T]`` filtered in time by its own taps from ``cond``."""
@@ -367,7 +416,7 @@ class Discriminator(nn.Module):
         super().__init__()
         self.cfg = cfg
         w = cfg.disc_width
-        c_in = cfg.n_channels + (ROOT_CHANNELS + CONTACT_CHANNELS if cfg.multitask else 0)
+        c_in = cfg.n_channels + (N_ROOT + N_CONTACT if cfg.multitask else 0)
         self.stem = nn.Conv1d(c_in, w, 3, padding=1)
         self.style_bias = nn.Embedding(cfg.n_styles + 1, w)
         self.content_bias = nn.Embedding(cfg.n_contents + 1, w)
@@ -413,7 +462,7 @@ def _labels(labels: Tensor | None, batch: int, n: int, name: str, device: torch.
         raise SmlibError(
             f"{name} labels: shape {tuple(labels.shape)} dtype {labels.dtype}; expected [{batch}] integers"
         )
-    if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) > n):
+    if labels.numel() and _host_checks(labels) and (int(labels.min()) < 0 or int(labels.max()) > n):
         raise SmlibError(f"{name} labels must be in 0..{n} ({n} = null label); got {labels.tolist()}")
     return labels.long()
 

@@ -2,8 +2,8 @@
 
 Paper section 4.1 applies "a Gaussian filter and inverse kinematics" to generated clips. Here:
 
-- ``fix_quaternion_signs``: ``q`` and ``-q`` are the same rotation; flipping signs so that each
-  quaternion stays in the hemisphere of the previous frame makes a clip safe to filter.
+- ``fix_quaternion_signs`` (``smlib.rotations``): ``q`` and ``-q`` are the same rotation; flipping
+  signs so that each quaternion stays in the hemisphere of the previous frame makes a clip safe to filter.
 - ``smooth_features``: a Gaussian filter along time on the 132 feature channels.
 - ``remove_foot_skating``: feet that the contact channels say are planted are pinned in place
   and the legs are re-posed by inverse kinematics (IK) so the ankles and toes reach the pins;
@@ -11,7 +11,7 @@ Paper section 4.1 applies "a Gaussian filter and inverse kinematics" to generate
   torch (float64 on CPU, analytic lever-arm Jacobian, every frame at once); numpy in and out.
   Unlike the reference (bug B11) the contacts are thresholded at 0.5, and feet are pinned at
   the height where they actually stand, not forced to y = 0.
-- ``foot_skating``: the metric, mean horizontal foot speed while in contact.
+- ``foot_skating`` (``smlib.metrics``): the metric, mean horizontal foot speed while in contact.
 - ``export_bvh``: features -> BVH on the CMU skeleton at 30 fps.
 """
 
@@ -28,7 +28,8 @@ from scipy.ndimage import gaussian_filter1d
 from smlib.bvh import Motion, write_bvh
 from smlib.errors import SmlibError
 from smlib.features import CONTACT_CHANNELS, POSITION_CHANNELS, ROTATION_CHANNELS, YAW_CHANNEL, features_to_motion
-from smlib.rotations import quat_mul, quat_normalize, quat_to_matrix
+from smlib.metrics import foot_skating  # noqa: F401  (the metric is smlib.metrics'; re-exported)
+from smlib.rotations import fix_quaternion_signs, quat_mul, quat_normalize, quat_to_matrix  # noqa: F401
 from smlib.skeleton import FOOT_JOINTS
 
 #: The two leg chains of the CMU skeleton (upper leg, lower leg, foot, toe), left then right.
@@ -40,25 +41,7 @@ def _numpy(x: Any) -> np.ndarray:
     return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
-# ------------------------------------------------------------------- sign continuity, smoothing
-def fix_quaternion_signs(q: Any) -> Any:
-    """Flip quaternions ``[..., T, J, 4]`` so each has a non-negative dot product with the previous frame.
-
-    Vectorised: a flip is needed where consecutive frames disagree, and the sign of frame t is
-    the cumulative product of those flips. The first frame keeps its sign. numpy or torch.
-    """
-    if q.shape[-1] != 4 or q.ndim < 3:
-        raise SmlibError(f"fix_quaternion_signs expects quaternions [..., T, J, 4], got shape {tuple(q.shape)}")
-    if isinstance(q, torch.Tensor):
-        flips = torch.where((q[..., 1:, :, :] * q[..., :-1, :, :]).sum(-1) < 0, -1.0, 1.0).to(q.dtype)
-        signs = torch.cat([torch.ones_like(flips[..., :1, :]), torch.cumprod(flips, dim=-2)], dim=-2)
-        return q * signs[..., None]
-    q = np.asarray(q, dtype=np.float64)
-    flips = np.where((q[..., 1:, :, :] * q[..., :-1, :, :]).sum(-1) < 0, -1.0, 1.0)
-    signs = np.concatenate([np.ones_like(flips[..., :1, :]), np.cumprod(flips, axis=-2)], axis=-2)
-    return q * signs[..., None]
-
-
+# ------------------------------------------------------------------------------------ smoothing
 def _check_features(features: np.ndarray, name: str = "features") -> np.ndarray:
     features = np.asarray(features, dtype=np.float64)
     if features.ndim < 2 or features.shape[-1] not in (128, 132):
@@ -88,26 +71,6 @@ def smooth_features(features: Any, sigma: float = 1.0, *, contacts: bool = False
         smoothed = gaussian_filter1d(features[..., CONTACT_CHANNELS], sigma, axis=time, mode="nearest")
         features[..., CONTACT_CHANNELS] = (smoothed >= 0.5).astype(np.float64)
     return features
-
-
-# --------------------------------------------------------------------------------- the metric
-def foot_skating(positions: Any, contacts: Any, fps: float = 30.0, foot_joints: Sequence[int] = FOOT_JOINTS) -> float:
-    """Mean horizontal foot speed while in contact (BVH units per second); lower is better.
-
-    A step from frame t-1 to t counts when the foot is in contact at both frames
-    (``contacts >= 0.5``). Accepts ``positions [..., T, J, 3]`` with ``contacts [..., T, 4]``;
-    a clip with no contact steps scores 0.
-    """
-    positions, contacts = np.asarray(_numpy(positions), np.float64), _numpy(contacts) >= 0.5
-    if positions.shape[-1] != 3 or contacts.shape[-1] != len(foot_joints) or positions.shape[:-2] != contacts.shape[:-1]:
-        raise SmlibError(
-            f"foot_skating needs positions [..., T, J, 3] and contacts [..., T, {len(foot_joints)}] with the "
-            f"same T; got {positions.shape} and {contacts.shape}"
-        )
-    feet = positions[..., list(foot_joints), :][..., [0, 2]]   # [..., T, 4, 2] ground plane
-    speed = np.linalg.norm(np.diff(feet, axis=-3), axis=-1) * fps  # [..., T-1, 4]
-    planted = contacts[..., 1:, :] & contacts[..., :-1, :]
-    return float(speed[planted].mean()) if planted.any() else 0.0
 
 
 # ---------------------------------------------------------------------- foot-contact targets

@@ -22,6 +22,8 @@ from typing import Union
 import numpy as np
 import torch
 
+from smlib.errors import SmlibError
+
 Array = Union[np.ndarray, torch.Tensor]
 
 AXES = {"x": 0, "y": 1, "z": 2}
@@ -172,9 +174,9 @@ def _axis_quat(axis: str, angle_rad: Array) -> Array:
 def _check_order(order: str, tait_bryan: bool) -> str:
     order = order.lower()
     if tait_bryan and order not in EULER_ORDERS:
-        raise ValueError(f"Euler order {order!r}: expected one of {', '.join(EULER_ORDERS)}")
+        raise SmlibError(f"Euler order {order!r}: expected one of {', '.join(EULER_ORDERS)}")
     if not order or any(a not in AXES for a in order):
-        raise ValueError(f"Euler order {order!r}: expected a string of axes 'x', 'y', 'z'")
+        raise SmlibError(f"Euler order {order!r}: expected a string of axes 'x', 'y', 'z'")
     return order
 
 
@@ -187,7 +189,7 @@ def euler_to_quat(angles: Array, order: str = "zyx") -> Array:
     order = _check_order(order, tait_bryan=False)
     angles = _float(angles)
     if angles.shape[-1] != len(order):
-        raise ValueError(f"angles of shape {tuple(angles.shape)}: expected [..., {len(order)}] for order {order!r}")
+        raise SmlibError(f"angles of shape {tuple(angles.shape)}: expected [..., {len(order)}] for order {order!r}")
     half = angles * (np.pi / 360.0)
     if order not in EULER_ORDERS:  # proper Euler or other axis strings: multiply the factors
         q = _axis_quat(order[0], 2 * half[..., 0])
@@ -271,3 +273,27 @@ def matrix_to_quat(m: Array) -> Array:
         q = np.take_along_axis(candidates, best[..., None, None], axis=-2)[..., 0, :]
     q = quat_normalize(q)
     return xp.where(q[..., :1] < 0, -q, q)
+
+
+# ------------------------------------------------------------------------------ sign continuity
+def fix_quaternion_signs(q: Array) -> Array:
+    """Flip quaternions ``[..., T, J, 4]`` so each has a non-negative dot product with the previous frame.
+
+    ``q`` and ``-q`` are the same rotation, but a sign flip between frames is a jump of up to 2 in
+    every component: harmless for a pose, fatal for anything that filters or diffuses the
+    channels. A flip is needed where consecutive frames disagree, and the sign of frame t is
+    the cumulative product of those flips (vectorised, no loop over frames). The first frame
+    keeps its sign. numpy (float64) or torch.
+    """
+    if q.shape[-1] != 4 or q.ndim < 3:
+        raise SmlibError(f"fix_quaternion_signs expects quaternions [..., T, J, 4], got shape {tuple(q.shape)}")
+    q = _float(q) if isinstance(q, torch.Tensor) else np.asarray(q, dtype=np.float64)
+    xp = _xp(q)
+    agree = (q[..., 1:, :, :] * q[..., :-1, :, :]).sum(-1)  # [..., T-1, J]
+    flips = xp.where(agree < 0, -1.0, 1.0)
+    if xp is torch:
+        flips = flips.to(q.dtype)
+        signs = torch.cat([torch.ones_like(flips[..., :1, :]), torch.cumprod(flips, dim=-2)], dim=-2)
+    else:
+        signs = np.concatenate([np.ones_like(flips[..., :1, :]), np.cumprod(flips, axis=-2)], axis=-2)
+    return q * signs[..., None]

@@ -19,6 +19,7 @@ features with unit quaternions and 0/1 contacts.
 from __future__ import annotations
 
 import argparse
+import warnings
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -26,12 +27,13 @@ import numpy as np
 import torch
 
 from smlib.bvh import Motion, read_bvh
-from smlib.config import budget, repo_root
-from smlib.data import CONTENTS, STYLES, parse_clip_name
+from smlib.config import budget
 from smlib.diffusion import DEFAULT_CLIP_X0, ClassifierFreeGuidance, SampleResult
 from smlib.errors import DataError, SmlibError
 from smlib.features import motion_to_features
-from smlib.train import Run, load_run
+from smlib.layout import N_FEATURES
+from smlib.runs import Run, load_run, pretrained_checkpoint
+from smlib.xia import CONTENTS, STYLES, parse_clip_name
 
 Labels = str | int | Sequence[str | int]
 METHODS = ("sdedit", "inversion")
@@ -39,13 +41,14 @@ SAMPLERS = ("ddim", "ddpm")
 
 
 def default_checkpoint() -> Path:
-    """The pretrained CPU checkpoint shipped in the source checkout: ``pretrained/cpu/checkpoint.pt``."""
-    return repo_root() / "pretrained" / "cpu" / "checkpoint.pt"
+    """The pretrained CPU checkpoint shipped with the package (``runs.pretrained_checkpoint``)."""
+    return pretrained_checkpoint()
 
 
 def load_generator(path: str | Path | None = None, device: str | torch.device = "cpu") -> Run:
-    """A trained run (EMA weights, eval mode) from ``RUN_DIR`` or its ``checkpoint.pt``; default the pretrained one."""
-    return load_run(default_checkpoint() if path is None else path, device)
+    """Deprecated name of ``smlib.runs.load_run`` (which also defaults to the pretrained model)."""
+    warnings.warn("smlib.sampling.load_generator is now smlib.runs.load_run", DeprecationWarning, stacklevel=2)
+    return load_run(path, device)
 
 
 # ----------------------------------------------------------------------------------- labels
@@ -85,18 +88,9 @@ def grid_labels(styles: Labels, contents: Labels, n: int = 1) -> tuple[np.ndarra
 
 
 # ----------------------------------------------------------------------------------- decoding
-def diffused_width(run: Run) -> int:
-    """Channels the diffusion acts on: the active rotations, plus the root for a model without heads."""
-    return run.config.model.n_channels
-
-
 def decode(run: Run, result: SampleResult) -> np.ndarray:
-    """Raw features ``[B, T, 132]`` (numpy float64) from a sampler's result on normalised channels."""
-    heads = {key: value.double() if isinstance(value, torch.Tensor) else value
-             for key, value in result.heads.items()}
-    features = run.features(result.x0.double(), heads.get("root"), heads.get("contacts"),
-                            heads.get("root_velocity"))  # contacts are logits: 1 where > 0
-    return features.cpu().numpy()
+    """Raw features ``[B, T, 132]`` of a sampler's result: ``run.decode(result)``."""
+    return run.decode(result)
 
 
 def _guided(run: Run, guidance: float, content_guidance: float, model: Any = None) -> Any:
@@ -107,13 +101,9 @@ def _guided(run: Run, guidance: float, content_guidance: float, model: Any = Non
     return ClassifierFreeGuidance(model, guidance, content_guidance, cfg.null_style, cfg.null_content)
 
 
-def _device(run: Run) -> torch.device:
-    return next(run.model.parameters()).device
-
-
-def _run_sampler(run: Run, model: Any, sampler: str, steps: int, **kwargs: Any) -> SampleResult:
+def _run_sampler(run: Run, model: Any, sampler: str, sampling_steps: int, **kwargs: Any) -> SampleResult:
     if sampler == "ddim":
-        return run.diffusion.ddim_sample(model, steps=steps, **kwargs)
+        return run.diffusion.ddim_sample(model, sampling_steps=sampling_steps, **kwargs)
     if sampler == "ddpm":
         return run.diffusion.ddpm_sample(model, **kwargs)
     raise SmlibError(f"unknown sampler {sampler!r}; choose from {', '.join(SAMPLERS)}")
@@ -127,7 +117,7 @@ def generate(
     n: int = 1,
     *,
     sampler: str = "ddim",
-    steps: int = 50,
+    sampling_steps: int = 50,
     guidance: float = 0.0,
     content_guidance: float = 0.0,
     seed: int = 0,
@@ -141,7 +131,7 @@ def generate(
     Args:
         run: a loaded run (``load_generator`` / ``smlib.train.load_run``).
         styles, contents: names, ids, comma lists or ``"all"``; ``grid_labels`` gives the order.
-        sampler: ``"ddim"`` (``steps`` network calls, deterministic) or ``"ddpm"`` (every step).
+        sampler: ``"ddim"`` (``sampling_steps`` network calls, deterministic) or ``"ddpm"`` (every step).
         guidance, content_guidance: classifier-free guidance scales for the style / content label.
         seed: seeds the starting noise (and DDPM's noise); same seed, same clips.
         clip_x0: clamp of the predicted clean sample while sampling (see ``smlib.diffusion``).
@@ -150,9 +140,9 @@ def generate(
         model: a stand-in for ``run.model`` with the same call signature (e.g. a ``StyleMixture``).
     """
     style_ids, content_ids = grid_labels(styles, contents, n)
-    device = _device(run)
+    device = run.device
     T = int(length or run.config.model.window)
-    shape = (len(style_ids), diffused_width(run), T)
+    shape = (len(style_ids), run.n_diffused, T)
     if noise is None:  # drawn on the CPU, so a seed gives the same clips on any device
         noise = torch.randn(shape, generator=torch.Generator().manual_seed(int(seed)))
     elif tuple(noise.shape) != shape:
@@ -160,7 +150,7 @@ def generate(
     step_noise = torch.Generator(device=device).manual_seed(int(seed) + 1)  # DDPM's per-step noise
     cond = dict(style=torch.as_tensor(style_ids, device=device), content=torch.as_tensor(content_ids, device=device))
     guided = _guided(run, guidance, content_guidance, model)
-    result = _run_sampler(run, guided, sampler, steps, x_T=noise.to(device), generator=step_noise,
+    result = _run_sampler(run, guided, sampler, sampling_steps, x_T=noise.to(device), generator=step_noise,
                           clip_x0=clip_x0, **cond)
     return decode(run, result)
 
@@ -197,15 +187,15 @@ def style_vector(run: Run, style: str | int) -> torch.Tensor:
 
 def interpolate_styles(
     run: Run, style_a: str | int, style_b: str | int, weights: Sequence[float], content: str | int = "walk",
-    *, seed: int = 0, steps: int = 50, length: int | None = None,
+    *, seed: int = 0, sampling_steps: int = 50, length: int | None = None,
 ) -> np.ndarray:
     """Clips ``[K, T, 132]`` under blends ``(1 - w) e_a + w e_b`` of two style embeddings, one shared noise."""
     weights = [float(w) for w in weights]
     e_a, e_b = style_vector(run, style_a), style_vector(run, style_b)
     mixture = StyleMixture(run.model, [(1 - w) * e_a + w * e_b for w in weights])
     T = int(length or run.config.model.window)
-    noise = torch.randn((1, diffused_width(run), T), generator=torch.Generator().manual_seed(int(seed)))
-    return generate(run, list(range(len(weights))), content, 1, steps=steps, seed=seed, length=T,
+    noise = torch.randn((1, run.n_diffused, T), generator=torch.Generator().manual_seed(int(seed)))
+    return generate(run, list(range(len(weights))), content, 1, sampling_steps=sampling_steps, seed=seed, length=T,
                     noise=noise.expand(len(weights), -1, -1).contiguous(), model=mixture)
 
 
@@ -236,20 +226,17 @@ def _as_clip(clip: Any) -> tuple[np.ndarray, int | None, int | None]:
         step = max(1, round((1 / 30) / clip.frame_time))
         return motion_to_features(clip, downsample=step), style, content
     features = clip.detach().cpu().numpy() if isinstance(clip, torch.Tensor) else np.asarray(clip, np.float64)
-    if features.ndim != 2 or features.shape[1] != 132:
+    if features.ndim != 2 or features.shape[1] != N_FEATURES:
         raise SmlibError(f"transfer takes a BVH path, a Motion or features [T, 132]; got shape {features.shape}")
     return features, style, content
 
 
 def encode(run: Run, features: np.ndarray) -> torch.Tensor:
-    """Normalised diffused channels ``[1, D, T]`` of raw features ``[T, 132]`` (the model's x_0)."""
-    x = run.normalizer.normalize(torch.as_tensor(features[:, :128].T[None], dtype=torch.float32))
-    rot, root = run.normalizer.split(x)
-    x0 = rot if run.config.model.multitask else torch.cat([rot, root], dim=1)
-    return x0.to(_device(run))
+    """Normalised diffused channels ``[1, D, T]`` of raw features ``[T, 132]``: ``run.encode(features)[0]``."""
+    return run.encode(features)[0]
 
 
-def invert(run: Run, clip: Any, steps: int = 50, *, style: str | int | None = None,
+def invert(run: Run, clip: Any, sampling_steps: int = 50, *, style: str | int | None = None,
            content: str | int | None = None) -> torch.Tensor:
     """The DDIM latent ``x_T [1, D, T]`` of a real clip under its own labels (``ddim_sample(x_T=...)`` rebuilds it)."""
     features, named_style, named_content = _as_clip(clip)
@@ -257,8 +244,8 @@ def invert(run: Run, clip: Any, steps: int = 50, *, style: str | int | None = No
     content_id = named_content if content is None else parse_labels(content, CONTENTS, "content")[0]
     if style_id is None or content_id is None:
         raise SmlibError("the clip's labels are unknown: pass style= and content= (e.g. 'neutral', 'walk')")
-    device = _device(run)
-    return run.diffusion.ddim_invert(run.model, encode(run, features), steps,
+    device = run.device
+    return run.diffusion.ddim_invert(run.model, encode(run, features), sampling_steps,
                                      style=torch.tensor([style_id], device=device),
                                      content=torch.tensor([content_id], device=device))
 
@@ -273,7 +260,7 @@ def transfer(
     content: str | int | None = None,
     source_style: str | int | None = None,
     source_content: str | int | None = None,
-    steps: int = 50,
+    sampling_steps: int = 50,
     guidance: float = 0.0,
     seed: int = 0,
     clip_x0: Any = DEFAULT_CLIP_X0,
@@ -309,7 +296,7 @@ def transfer(
     if method == "inversion" and named_style is None:
         raise SmlibError("inversion needs the clip's own style: pass source_style= (e.g. 'neutral')")
     style_ids = parse_labels(style, STYLES, "style")
-    device = _device(run)
+    device = run.device
     B = len(style_ids)
     x0 = encode(run, features).expand(B, -1, -1).contiguous()
     cond = dict(style=torch.as_tensor(style_ids, device=device),
@@ -322,24 +309,26 @@ def transfer(
     generator = torch.Generator().manual_seed(int(seed))
     noise = torch.randn(x0.shape, generator=generator).to(device)
     model = _guided(run, guidance, 0.0)
-    result = run.diffusion.style_transfer(model, x0, t0, sampler="ddim", steps=steps, source=source,
+    result = run.diffusion.style_transfer(model, x0, t0, sampler="ddim", sampling_steps=sampling_steps, source=source,
                                           noise=noise, clip_x0=clip_x0, **cond)
     return decode(run, result)
 
 
 # --------------------------------------------------------------------------------------- CLI
 def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", help="run folder or checkpoint.pt (default: pretrained/cpu)")
+    parser.add_argument("--checkpoint", help="run folder or checkpoint.pt (default: the pretrained model)")
     parser.add_argument("--style", default="all", help="style name(s), comma-separated, or 'all' "
                         f"({', '.join(STYLES)})")
     parser.add_argument("--content", default=None, help="content name(s), comma-separated, or 'all' "
                         f"({', '.join(CONTENTS)}; default walk, or a transferred clip's own)")
     parser.add_argument("--n", type=int, default=1, help="clips per (style, content) pair")
-    parser.add_argument("--sampler", choices=SAMPLERS, default="ddim")
-    parser.add_argument("--steps", type=int, default=None, help="DDIM steps (default 50; 10 in fast mode)")
+    parser.add_argument("--sampler", choices=SAMPLERS, default="ddim",
+                        help="ddim: --sampling-steps network calls, deterministic; ddpm: every timestep")
+    parser.add_argument("--sampling-steps", type=int, default=None,
+                        help="DDIM steps (default 50; 10 in fast mode); DDPM refuses it")
     parser.add_argument("--guidance", type=float, default=0.0, help="classifier-free guidance scale for the style")
     parser.add_argument("--length", type=int, default=None, help="frames per clip (default: the training window)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the starting noise (same seed, same clips)")
     parser.add_argument("--out", required=True, help="output folder (samples.npz, BVH files, GIF)")
     parser.add_argument("--bvh", action="store_true", help="also write one BVH file per clip")
     parser.add_argument("--gif", action="store_true", help="also write samples.gif, all clips side by side")
@@ -347,7 +336,7 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--transfer-from", metavar="CLIP.bvh", help="re-style this clip instead of generating")
     parser.add_argument("--t0", type=float, default=0.5, help="transfer noise level in [0, 1]")
     parser.add_argument("--method", choices=METHODS, default="sdedit", help="transfer method")
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
 
 
 def _write_outputs(out: Path, features: np.ndarray, names: list[str], args: argparse.Namespace) -> list[Path]:
@@ -369,8 +358,13 @@ def _write_outputs(out: Path, features: np.ndarray, names: list[str], args: argp
 
 
 def cli_main(args: argparse.Namespace) -> int:
-    run = load_generator(args.checkpoint, args.device)
-    steps = args.steps if args.steps is not None else budget(50, 10)
+    if args.sampler == "ddpm" and args.sampling_steps is not None:
+        raise SmlibError("--sampling-steps applies to DDIM; DDPM walks every timestep of the chain "
+                         "(leave --sampling-steps out, or use --sampler ddim)")
+    if args.transfer_from and not Path(args.transfer_from).is_file():
+        raise DataError(f"{args.transfer_from}: no such file (--transfer-from takes a BVH file)")
+    run = load_run(args.checkpoint, args.device)
+    steps = args.sampling_steps if args.sampling_steps is not None else budget(50, 10)
     if args.transfer_from:
         style_ids = np.asarray(parse_labels(args.style, STYLES, "style"), np.int64)
         content = args.content if args.content is not None else _named_content(args.transfer_from)
@@ -379,13 +373,13 @@ def cli_main(args: argparse.Namespace) -> int:
                             f"({', '.join(CONTENTS)})")
         (content_id,) = parse_labels(content, CONTENTS, "content")
         features = transfer(run, args.transfer_from, style_ids, args.t0, method=args.method, content=content_id,
-                            steps=steps, guidance=args.guidance, seed=args.seed)
+                            sampling_steps=steps, guidance=args.guidance, seed=args.seed)
         content_ids = np.full(len(style_ids), content_id, np.int64)
         names = [f"{Path(args.transfer_from).stem}_to_{STYLES[s]}" for s in style_ids]
     else:
         contents = args.content if args.content is not None else "walk"
         style_ids, content_ids = grid_labels(args.style, contents, args.n)
-        features = generate(run, args.style, contents, args.n, sampler=args.sampler, steps=steps,
+        features = generate(run, args.style, contents, args.n, sampler=args.sampler, sampling_steps=steps,
                             guidance=args.guidance, seed=args.seed, length=args.length)
         repeat = np.arange(len(style_ids)) % args.n
         names = [f"{STYLES[s]}_{CONTENTS[c]}_{i:02d}" for s, c, i in zip(style_ids, content_ids, repeat)]

@@ -8,11 +8,12 @@ import pytest
 import torch
 from scipy import stats
 
-from smlib.diffusion import (
-    NULL_CONTENT, NULL_STYLE, ClassifierFreeGuidance, Diffusion, GaussianMixtureDenoiser,
-    cosine_beta_schedule, drop_labels, linear_beta_schedule,
-)
+from smlib.diffusion import ClassifierFreeGuidance, Diffusion, cosine_beta_schedule, drop_labels, linear_beta_schedule
 from smlib.errors import SmlibError
+from smlib.toy import GaussianMixtureDenoiser
+from smlib.xia import CONTENTS, STYLES
+
+NULL_STYLE, NULL_CONTENT = len(STYLES), len(CONTENTS)  # the labels one past the Xia ones
 
 F64 = torch.float64
 
@@ -129,10 +130,9 @@ def test_q_posterior_matches_formula_and_bayes(diffusion):
     t = torch.randint(1, 1000, (16,), generator=g)
     beta, ab = diffusion.betas[t][:, None], diffusion.alphas_cumprod[t][:, None]
     ab_prev = diffusion.alphas_cumprod[t - 1][:, None]
-    mean, var, log_var = diffusion.q_posterior(x0, x_t, t)
+    mean, var = diffusion.q_posterior(x0, x_t, t)
     torch.testing.assert_close(mean, (ab_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - ab_prev) * x_t) / (1 - ab))
     torch.testing.assert_close(var, beta * (1 - ab_prev) / (1 - ab))
-    torch.testing.assert_close(log_var, var.log())
     # Bayes: q(x_{t-1}|x0) q(x_t|x_{t-1}) is Gaussian in x_{t-1}; its precision and mean agree
     precision = 1 / (1 - ab_prev) + (1 - beta) / beta
     bayes_mean = (ab_prev.sqrt() * x0 / (1 - ab_prev) + (1 - beta).sqrt() * x_t / beta) / precision
@@ -196,7 +196,7 @@ def test_ddim_feeds_the_current_x_t_to_the_model(diffusion):
         return torch.zeros_like(x_t)
 
     x_T = torch.randn(2, 3, generator=seeded(13), dtype=F64)
-    result = diffusion.ddim_sample(model, x_T=x_T, steps=5, clip_x0=None)
+    result = diffusion.ddim_sample(model, x_T=x_T, sampling_steps=5, clip_x0=None)
     assert len(seen) == 5 and torch.equal(seen[0], x_T)
     assert all(not torch.allclose(a, b) for a, b in zip(seen, seen[1:]))  # not the initial noise (B4)
     torch.testing.assert_close(result.x0, x_T / diffusion.alphas_cumprod[999].sqrt())  # eps = 0 => x0 = x_T / a
@@ -208,7 +208,7 @@ def test_ddim_feeds_the_current_x_t_to_the_model(diffusion):
 def test_ddpm_and_ddim_reproduce_a_gaussian(diffusion):
     model = GaussianMixtureDenoiser(diffusion, means=[[1.5, -0.5]], stds=[[0.7, 0.2]])
     ddpm = diffusion.ddpm_sample(model, (3000, 2), generator=seeded(14), dtype=F64).x0
-    ddim = {n: diffusion.ddim_sample(model, (3000, 2), steps=n, generator=seeded(14), dtype=F64).x0 for n in (20, 200)}
+    ddim = {n: diffusion.ddim_sample(model, (3000, 2), sampling_steps=n, generator=seeded(14), dtype=F64).x0 for n in (20, 200)}
     for x in (ddpm, ddim[200]):
         np.testing.assert_allclose(x.mean(0).numpy(), [1.5, -0.5], atol=0.04)
         np.testing.assert_allclose(x.std(0).numpy(), [0.7, 0.2], rtol=0.05)
@@ -221,7 +221,7 @@ def test_ddpm_and_ddim_reproduce_a_1d_mixture(diffusion, mixture_1d):
         return 0.3 * stats.norm.cdf(x, -2.0, 0.5) + 0.7 * stats.norm.cdf(x, 1.5, 0.8)
 
     ddpm = diffusion.ddpm_sample(mixture_1d, (2500, 1), generator=seeded(16), dtype=F64).x0.squeeze(1).numpy()
-    ddim = diffusion.ddim_sample(mixture_1d, (2500, 1), steps=100, generator=seeded(17), dtype=F64).x0.squeeze(1).numpy()
+    ddim = diffusion.ddim_sample(mixture_1d, (2500, 1), sampling_steps=100, generator=seeded(17), dtype=F64).x0.squeeze(1).numpy()
     for x in (ddpm, ddim, mixture_1d.sample(2500, seeded(15)).squeeze(1).numpy()):
         assert stats.kstest(x, mixture_cdf).pvalue > 1e-3
         assert np.mean(x < 0) == pytest.approx(mixture_cdf(0.0), abs=0.03)  # the mode weights survive
@@ -230,7 +230,7 @@ def test_ddpm_and_ddim_reproduce_a_1d_mixture(diffusion, mixture_1d):
 def test_ddim_reproduces_a_2d_mixture(diffusion):
     model = GaussianMixtureDenoiser(diffusion, means=[[-2, 0], [2, 0], [0, 2.5]], stds=0.4, weights=[1, 1, 2])
     truth = model.sample(20000, seeded(18)).numpy()
-    x = diffusion.ddim_sample(model, (3000, 2), steps=100, generator=seeded(19), dtype=F64).x0.numpy()
+    x = diffusion.ddim_sample(model, (3000, 2), sampling_steps=100, generator=seeded(19), dtype=F64).x0.numpy()
     np.testing.assert_allclose(x.mean(0), truth.mean(0), atol=0.08)
     np.testing.assert_allclose(np.cov(x.T), np.cov(truth.T), atol=0.15)
     nearest = np.linalg.norm(x[:, None] - model.means.numpy()[None], axis=2).min(1)
@@ -244,7 +244,7 @@ def test_parameterisations_give_the_same_samples():
     for kind in ("eps", "x0", "v"):
         model = GaussianMixtureDenoiser(diffusion, means, stds, prediction=kind)
         x_T = torch.randn(256, 2, generator=seeded(20), dtype=F64)
-        samples[kind] = (diffusion.ddim_sample(model, x_T=x_T, steps=20).x0,
+        samples[kind] = (diffusion.ddim_sample(model, x_T=x_T, sampling_steps=20).x0,
                          diffusion.ddpm_sample(model, x_T=x_T, generator=seeded(21)).x0)
     for kind in ("x0", "v"):
         for a, b in zip(samples[kind], samples["eps"]):
@@ -253,16 +253,16 @@ def test_parameterisations_give_the_same_samples():
 
 def test_ddim_eta0_is_deterministic_and_inversion_reconstructs(diffusion, mixture_1d):
     x_T = torch.randn(500, 1, generator=seeded(22), dtype=F64)
-    first = diffusion.ddim_sample(mixture_1d, x_T=x_T, steps=50, generator=seeded(1)).x0
-    second = diffusion.ddim_sample(mixture_1d, x_T=x_T, steps=50, generator=seeded(2)).x0
+    first = diffusion.ddim_sample(mixture_1d, x_T=x_T, sampling_steps=50, generator=seeded(1)).x0
+    second = diffusion.ddim_sample(mixture_1d, x_T=x_T, sampling_steps=50, generator=seeded(2)).x0
     assert torch.equal(first, second)
     x0 = mixture_1d.sample(500, seeded(23))
-    noise = diffusion.ddim_invert(mixture_1d, x0, steps=200)
+    noise = diffusion.ddim_invert(mixture_1d, x0, sampling_steps=200)
     assert noise.std().item() == pytest.approx(1.0, abs=0.1)  # inverted data looks like N(0, 1)
-    error = (diffusion.ddim_sample(mixture_1d, x_T=noise, steps=200).x0 - x0).abs()
+    error = (diffusion.ddim_sample(mixture_1d, x_T=noise, sampling_steps=200).x0 - x0).abs()
     assert error.mean().item() < 0.02 and error.max().item() < 0.15
-    refined = diffusion.ddim_invert(mixture_1d, x0, steps=100, refine=2)  # fixed-point iterations
-    assert (diffusion.ddim_sample(mixture_1d, x_T=refined, steps=100).x0 - x0).abs().max().item() < 1e-3
+    refined = diffusion.ddim_invert(mixture_1d, x0, sampling_steps=100, refine=2)  # fixed-point iterations
+    assert (diffusion.ddim_sample(mixture_1d, x_T=refined, sampling_steps=100).x0 - x0).abs().max().item() < 1e-3
 
 
 def test_clip_x0_bounds_the_samples(diffusion, mixture_1d):
@@ -270,7 +270,7 @@ def test_clip_x0_bounds_the_samples(diffusion, mixture_1d):
     assert x.abs().max().item() <= 1.0 and x.abs().max().item() > 0.9
     low, high = torch.tensor([-0.5, -3.0], dtype=F64), torch.tensor([0.5, 0.1], dtype=F64)
     model = GaussianMixtureDenoiser(diffusion, [[0.0, 0.0]], 1.0)
-    x = diffusion.ddim_sample(model, (500, 2), steps=10, generator=seeded(25), dtype=F64, clip_x0=(low, high)).x0
+    x = diffusion.ddim_sample(model, (500, 2), sampling_steps=10, generator=seeded(25), dtype=F64, clip_x0=(low, high)).x0
     assert torch.all((x >= low) & (x <= high)) and x[:, 1].min() < -1.0
 
 
@@ -322,13 +322,13 @@ def test_guidance_combines_the_null_label_branches(diffusion, labelled):
 
 def test_guidance_runs_one_batch_with_null_labels_and_keeps_heads(diffusion):
     model = FixedEps()
-    guided = ClassifierFreeGuidance(model, style_scale=2.0, content_scale=0.0)
+    guided = ClassifierFreeGuidance(model, style_scale=2.0, content_scale=0.0, null_style=NULL_STYLE, null_content=NULL_CONTENT)
     out = guided(torch.zeros(3, 2), torch.full((3,), 5), style=torch.tensor([1, 2, 3]), content=torch.tensor([0, 4, 5]))
     t, cond = model.calls[-1]
     assert len(t) == 6 and cond["style"].tolist() == [1, 2, 3] + [NULL_STYLE] * 3
     assert cond["content"].tolist() == [0, 4, 5] * 2
     assert out["eps"].shape == (3, 2) and out["root"].shape == (3, 4) and out["contacts"].shape == (3, 4)
-    both = ClassifierFreeGuidance(model, 1.0, 1.0)
+    both = ClassifierFreeGuidance(model, 1.0, 1.0, null_style=NULL_STYLE, null_content=NULL_CONTENT)
     both(torch.zeros(3, 2), torch.full((3,), 5), style=torch.tensor([1, 2, 3]), content=torch.tensor([0, 4, 5]))
     assert model.calls[-1][1]["content"].tolist()[6:] == [NULL_CONTENT] * 3
     both(torch.zeros(3, 2), torch.full((3,), 5), content=torch.tensor([0, 4, 5]))  # no style = the null style
@@ -337,24 +337,24 @@ def test_guidance_runs_one_batch_with_null_labels_and_keeps_heads(diffusion):
 
 def test_guidance_sharpens_the_conditional(diffusion, labelled):
     style, content = torch.zeros(2000, dtype=torch.long), torch.zeros(2000, dtype=torch.long)
-    plain = diffusion.ddim_sample(labelled, (2000, 2), steps=50, generator=seeded(29), dtype=F64, style=style, content=content).x0
+    plain = diffusion.ddim_sample(labelled, (2000, 2), sampling_steps=50, generator=seeded(29), dtype=F64, style=style, content=content).x0
     np.testing.assert_allclose(plain.mean(0).numpy(), [-2, -2], atol=0.05)  # the (0, 0) component only
     guided_model = ClassifierFreeGuidance(labelled, style_scale=3.0, null_style=2, null_content=2)
-    guided = diffusion.ddim_sample(guided_model, (2000, 2), steps=50, generator=seeded(29), dtype=F64, style=style, content=content).x0
+    guided = diffusion.ddim_sample(guided_model, (2000, 2), sampling_steps=50, generator=seeded(29), dtype=F64, style=style, content=content).x0
     assert guided[:, 0].mean() < plain[:, 0].mean() - 0.05  # pushed away from the other style
 
 
 def test_drop_labels():
     style, content = torch.arange(8).repeat(500), torch.arange(6).repeat(500)[:4000]
-    same = drop_labels(style, content, 0.0, 0.0, seeded(30))
+    same = drop_labels(style, content, 0.0, 0.0, seeded(30), NULL_STYLE, NULL_CONTENT)
     assert torch.equal(same[0], style) and torch.equal(same[1], content)
-    gone = drop_labels(style, content, 1.0, 1.0, seeded(30))
+    gone = drop_labels(style, content, 1.0, 1.0, seeded(30), NULL_STYLE, NULL_CONTENT)
     assert torch.all(gone[0] == NULL_STYLE) and torch.all(gone[1] == NULL_CONTENT)
-    s, c = drop_labels(style, content, 0.1, 0.3, seeded(31))
+    s, c = drop_labels(style, content, 0.1, 0.3, seeded(31), NULL_STYLE, NULL_CONTENT)
     assert np.mean((s == NULL_STYLE).numpy()) == pytest.approx(0.1, abs=0.02)
     assert np.mean((c == NULL_CONTENT).numpy()) == pytest.approx(0.3, abs=0.03)
     assert torch.all((s == style) | (s == NULL_STYLE))
-    assert torch.equal(drop_labels(style, content, 0.1, 0.3, seeded(31))[0], s)
+    assert torch.equal(drop_labels(style, content, 0.1, 0.3, seeded(31), NULL_STYLE, NULL_CONTENT)[0], s)
 
 
 # --------------------------------------------------------------------------- style transfer
@@ -372,24 +372,24 @@ def test_sdedit_moves_from_the_source_to_the_target_as_t0_grows(diffusion, label
                                     style=ones[:300], content=zeros[:300])
     assert len(ddpm.timesteps) == diffusion.start_step(0.6) + 1 == 600
     assert 1.5 < ddpm.x0[:, 0].mean().item() < x_means[-1]  # some of the source survives t0 = 0.6
-    assert len(diffusion.style_transfer(labelled, source, 0.5, steps=50, style=ones, content=zeros).timesteps) == 25
+    assert len(diffusion.style_transfer(labelled, source, 0.5, sampling_steps=50, style=ones, content=zeros).timesteps) == 25
 
 
 def test_inversion_transfer_moves_the_clip_to_the_target_style(diffusion, labelled):
     style0, content0 = torch.zeros(300, dtype=torch.long), torch.zeros(300, dtype=torch.long)
     x0 = labelled.sample(300, seeded(35), style=style0, content=content0)
     source = dict(style=style0, content=content0)
-    same = diffusion.style_transfer(labelled, x0, 1.0, steps=200, source=source, **source).x0
+    same = diffusion.style_transfer(labelled, x0, 1.0, sampling_steps=200, source=source, **source).x0
     assert (same - x0).abs().max().item() < 0.1
     # each label pair picks one Gaussian, and DDIM moves every Gaussian's points alike, so with an
     # exact inversion (refine) the transfer is one shift by the change of mean (less a sliver: the
     # sqrt(alpha_bar_T) * mean signal left in x_T)
     target = dict(style=torch.ones(300, dtype=torch.long), content=content0)
-    moved = diffusion.style_transfer(labelled, x0, 1.0, steps=100, source=source, refine=2, **target).x0
+    moved = diffusion.style_transfer(labelled, x0, 1.0, sampling_steps=100, source=source, refine=2, **target).x0
     shift = moved - x0
     assert shift.std(0).max().item() < 1e-3
     np.testing.assert_allclose(shift.mean(0).numpy(), [4.0, 0.0], atol=0.02)
-    half = diffusion.style_transfer(labelled, x0, 0.5, steps=100, source=source, refine=2, **target).x0 - x0
+    half = diffusion.style_transfer(labelled, x0, 0.5, sampling_steps=100, source=source, refine=2, **target).x0 - x0
     assert half.std(0).max().item() < 1e-3 and 2.0 < half[:, 0].mean().item() < shift[:, 0].mean().item()
 
 
@@ -404,13 +404,13 @@ def test_bad_input_raises_clear_errors(diffusion, mixture_1d):
     with pytest.raises(SmlibError, match=r"\[0, 999\]"):
         diffusion.q_sample(torch.zeros(2, 1), torch.tensor([0, 1000]))
     with pytest.raises(SmlibError, match="clip_x0"):
-        diffusion.ddim_sample(mixture_1d, (2, 1), steps=2, clip_x0="yes")
+        diffusion.ddim_sample(mixture_1d, (2, 1), sampling_steps=2, clip_x0="yes")
     with pytest.raises(SmlibError, match="t0"):
         diffusion.style_transfer(mixture_1d, torch.zeros(2, 1), 1.5)
     with pytest.raises(SmlibError, match="shape"):
-        diffusion.ddim_sample(lambda x, t: torch.zeros(3), (2, 1), steps=2)
+        diffusion.ddim_sample(lambda x, t: torch.zeros(3), (2, 1), sampling_steps=2)
     with pytest.raises(SmlibError, match="no 'eps'"):
-        diffusion.ddim_sample(lambda x, t: {"x0": x}, (2, 1), steps=2)
+        diffusion.ddim_sample(lambda x, t: {"x0": x}, (2, 1), sampling_steps=2)
     bad = FixedEps()
     bad.prediction = "score"
     with pytest.raises(SmlibError, match="prediction"):
@@ -418,4 +418,4 @@ def test_bad_input_raises_clear_errors(diffusion, mixture_1d):
     with pytest.raises(SmlibError, match="does not match"):
         diffusion.ddpm_sample(mixture_1d, (3, 1), x_T=torch.zeros(2, 1))
     with pytest.raises(SmlibError, match="probability"):
-        drop_labels(torch.zeros(2, dtype=torch.long), torch.zeros(2, dtype=torch.long), 1.2, 0.0)
+        drop_labels(torch.zeros(2, dtype=torch.long), torch.zeros(2, dtype=torch.long), 1.2, 0.0, None, 8, 6)

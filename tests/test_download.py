@@ -116,7 +116,7 @@ def test_ensure_xia_downloads_once_into_its_folder(served, tmp_path, monkeypatch
     assert data.ensure_xia(dest) == dest and len(list(dest.glob("*.bvh"))) == 56
     assert data.ensure_xia(dest) == dest and len(server.requests) == 56
     monkeypatch.setenv("SMLIB_XIA_URL", "http://127.0.0.1:1/")
-    with pytest.raises(DataError, match=r"(?s)could not be fetched.*get_xia.py.*mocap_xia.zip"):
+    with pytest.raises(DataError, match=r"(?s)could not be fetched.*python -m smlib.download.*mocap_xia.zip"):
         data.ensure_xia(tmp_path / "other")
 
 

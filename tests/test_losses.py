@@ -136,7 +136,9 @@ def test_shape_mismatch_is_an_error():
 
 
 def all_terms() -> dict[str, torch.Tensor]:
-    return {name: torch.tensor(float(i + 1), requires_grad=True) for i, name in enumerate(TERMS)}
+    order = ("noise", "foot", "root", "adversarial", "velocity", "acceleration")  # values 1..6
+    assert set(order) == set(TERMS)
+    return {name: torch.tensor(float(i + 1), requires_grad=True) for i, name in enumerate(order)}
 
 
 def test_total_loss_uses_the_paper_weights():

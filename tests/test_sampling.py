@@ -9,13 +9,15 @@ import torch
 from smlib import sampling
 from smlib.bvh import read_bvh
 from smlib.cli import main
-from smlib.data import Normalizer, make_windows
 from smlib.diffusion import Diffusion
 from smlib.errors import SmlibError
 from smlib.features import motion_to_features
 from smlib.models import Denoiser, ModelConfig
+from smlib.normalize import Normalizer
 from smlib.postprocess import remove_foot_skating
-from smlib.train import FORMAT_VERSION, Run, TrainConfig, _to_storable, save_checkpoint
+from smlib.recipe import TrainConfig
+from smlib.runs import CHECKPOINT_FORMAT, Run, save_checkpoint, to_storable
+from smlib.windows import make_windows
 
 SOURCE = "neutral_01_000.bvh"
 
@@ -61,7 +63,7 @@ def test_generate_the_whole_grid_in_one_batch(run, monkeypatch):
     calls = []
     original = run.model.forward
     monkeypatch.setattr(run.model, "forward", lambda x, t, **kw: calls.append(x.shape[0]) or original(x, t, **kw))
-    features = sampling.generate(run, "all", "all", 1, steps=4, seed=3)
+    features = sampling.generate(run, "all", "all", 1, sampling_steps=4, seed=3)
     assert features.shape == (48, 32, 132) and np.isfinite(features).all()
     assert calls == [48] * 4  # one network call per DDIM step, all 48 clips together
     quats = features[..., :124].reshape(48, 32, 31, 4)
@@ -71,16 +73,16 @@ def test_generate_the_whole_grid_in_one_batch(run, monkeypatch):
 
 
 def test_generate_is_seeded_and_labels_change_the_output(run):
-    a = sampling.generate(run, "old", "walk", 2, steps=3, seed=1)
-    assert np.array_equal(a, sampling.generate(run, "old", "walk", 2, steps=3, seed=1))
-    assert not np.allclose(a, sampling.generate(run, "old", "walk", 2, steps=3, seed=2))
+    a = sampling.generate(run, "old", "walk", 2, sampling_steps=3, seed=1)
+    assert np.array_equal(a, sampling.generate(run, "old", "walk", 2, sampling_steps=3, seed=1))
+    assert not np.allclose(a, sampling.generate(run, "old", "walk", 2, sampling_steps=3, seed=2))
     assert not np.allclose(a[0], a[1])  # two clips of one pair differ
     noise = torch.randn(1, 104, 32, generator=torch.Generator().manual_seed(0)).expand(2, -1, -1)
-    same_noise = sampling.generate(run, ["old", "sexy"], "walk", 1, steps=3, noise=noise)
+    same_noise = sampling.generate(run, ["old", "sexy"], "walk", 1, sampling_steps=3, noise=noise)
     assert not np.allclose(same_noise[0], same_noise[1])
-    longer = sampling.generate(run, "old", "walk", 1, steps=2, length=50, sampler="ddim")
+    longer = sampling.generate(run, "old", "walk", 1, sampling_steps=2, length=50, sampler="ddim")
     assert longer.shape == (1, 50, 132)
-    guided = sampling.generate(run, "old", "walk", 2, steps=3, seed=1, guidance=2.0)
+    guided = sampling.generate(run, "old", "walk", 2, sampling_steps=3, seed=1, guidance=2.0)
     assert guided.shape == a.shape and not np.allclose(guided, a)
     with pytest.raises(SmlibError, match="noise has shape"):
         sampling.generate(run, "old", "walk", 1, noise=torch.zeros(2, 104, 32))
@@ -97,9 +99,9 @@ def test_ddpm_sampler_is_seeded_too(run):
 
 
 def test_style_interpolation_ends_at_the_pure_styles(run):
-    mixed = sampling.interpolate_styles(run, "neutral", "old", [0.0, 0.5, 1.0], "walk", steps=3, seed=4)
+    mixed = sampling.interpolate_styles(run, "neutral", "old", [0.0, 0.5, 1.0], "walk", sampling_steps=3, seed=4)
     noise = torch.randn((1, 104, 32), generator=torch.Generator().manual_seed(4)).expand(2, -1, -1)
-    pure = sampling.generate(run, ["neutral", "old"], "walk", 1, steps=3, noise=noise)
+    pure = sampling.generate(run, ["neutral", "old"], "walk", 1, sampling_steps=3, noise=noise)
     assert np.allclose(mixed[0], pure[0], atol=1e-5) and np.allclose(mixed[2], pure[1], atol=1e-5)
     assert not np.allclose(mixed[1], pure[0], atol=1e-3) and not np.allclose(mixed[1], pure[1], atol=1e-3)
 
@@ -115,19 +117,19 @@ def test_slerp_keeps_the_norm_of_gaussian_latents():
 
 def test_transfer_sdedit_and_inversion(run, bvh_dir, clips):
     path = bvh_dir / SOURCE
-    out = sampling.transfer(run, path, "all", t0=0.3, steps=10)
+    out = sampling.transfer(run, path, "all", t0=0.3, sampling_steps=10)
     assert out.shape == (8, 82, 132) and np.isfinite(out).all()
     assert not np.allclose(out[0], out[4])  # styles differ
     # t0 = 0 keeps the clip's rotations: one step at t = 0, where the noise is only 1% of a z-score
-    kept = sampling.transfer(run, clips["neutral_01_000"], "old", t0=0.0, steps=10, source_content="walk")
+    kept = sampling.transfer(run, clips["neutral_01_000"], "old", t0=0.0, sampling_steps=10, source_content="walk")
     q_in = clips["neutral_01_000"][:, :124].reshape(82, 31, 4)
     distance = lambda q: 1 - np.abs((q_in * q[:, :124].reshape(82, 31, 4)).sum(-1))
     assert distance(kept[0]).max() < 5e-4  # within ~3 degrees
     assert distance(out[3]).max() > 100 * distance(kept[0]).max()
-    inverted = sampling.transfer(run, path, ["old", "proud"], t0=0.5, method="inversion", steps=10)
+    inverted = sampling.transfer(run, path, ["old", "proud"], t0=0.5, method="inversion", sampling_steps=10)
     assert inverted.shape == (2, 82, 132)
-    assert np.array_equal(inverted, sampling.transfer(run, path, ["old", "proud"], t0=0.5, method="inversion", steps=10))
-    latent = sampling.invert(run, path, steps=10)
+    assert np.array_equal(inverted, sampling.transfer(run, path, ["old", "proud"], t0=0.5, method="inversion", sampling_steps=10))
+    latent = sampling.invert(run, path, sampling_steps=10)
     assert latent.shape == (1, 104, 82)
     with pytest.raises(SmlibError, match="source_style"):
         sampling.transfer(run, clips["neutral_01_000"], "old", method="inversion", source_content="walk")
@@ -139,7 +141,7 @@ def test_transfer_sdedit_and_inversion(run, bvh_dir, clips):
 
 def test_model_without_heads_diffuses_the_root_too(run):
     plain = tiny_run(run.normalizer, multitask=False)
-    features = sampling.generate(plain, "old", "run", 2, steps=3)
+    features = sampling.generate(plain, "old", "run", 2, sampling_steps=3)
     assert features.shape == (2, 32, 132) and (features[..., 128:] == 0).all()
 
 
@@ -147,8 +149,9 @@ def write_checkpoint(run: Run, folder) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     state = run.model.state_dict()
     save_checkpoint(folder / "checkpoint.pt", {
-        "format_version": FORMAT_VERSION, "step": 0, "model": state, "ema": state, "config": run.config.to_dict(),
-        "normalizer": _to_storable(run.normalizer.to_dict()), "data_hash": "tiny"})
+        "format_version": CHECKPOINT_FORMAT, "step": 0, "model": state, "ema": state, "config": run.config.to_dict(),
+        "normalizer": to_storable(run.normalizer.to_dict()), "data_hash": "tiny", "data_split": "",
+        "quaternion_signs": "continuous"})
 
 
 def test_cli_writes_samples_bvh_and_gif(run, bvh_dir, tmp_path, capsys):
@@ -157,11 +160,11 @@ def test_cli_writes_samples_bvh_and_gif(run, bvh_dir, tmp_path, capsys):
     write_checkpoint(run, tmp_path / "run")
     out = tmp_path / "out"
     code = main(["sample", "--checkpoint", str(tmp_path / "run"), "--style", "old", "--content", "walk,run",
-                 "--steps", "3", "--length", "16", "--out", str(out), "--bvh", "--gif", "--cleanup"])
+                 "--sampling-steps", "3", "--length", "16", "--out", str(out), "--bvh", "--gif", "--cleanup"])
     assert code == 0 and "wrote 2 clips" in capsys.readouterr().out
     saved = np.load(out / "samples.npz")
     assert saved["features"].shape == (2, 16, 132) and saved["contents"].tolist() == [0, 1]
-    expected = sampling.generate(run, "old", "walk,run", 1, steps=3, length=16)
+    expected = sampling.generate(run, "old", "walk,run", 1, sampling_steps=3, length=16)
     assert np.allclose(saved["features"], expected, atol=1e-5)
     assert sorted(p.name for p in out.glob("*.bvh")) == ["old_run_00.bvh", "old_walk_00.bvh"]
     exported = read_bvh(out / "old_walk_00.bvh")
@@ -170,13 +173,13 @@ def test_cli_writes_samples_bvh_and_gif(run, bvh_dir, tmp_path, capsys):
     with Image.open(out / "samples.gif") as gif:
         assert gif.n_frames == 16
     code = main(["sample", "--checkpoint", str(tmp_path / "run"), "--style", "proud", "--out", str(tmp_path / "t"),
-                 "--transfer-from", str(bvh_dir / SOURCE), "--t0", "0.4", "--steps", "5", "--method", "inversion"])
+                 "--transfer-from", str(bvh_dir / SOURCE), "--t0", "0.4", "--sampling-steps", "5", "--method", "inversion"])
     saved = np.load(tmp_path / "t" / "samples.npz")
     assert code == 0 and saved["features"].shape == (1, 82, 132) and saved["contents"].tolist() == [0]
     assert saved["names"].tolist() == ["neutral_01_000_to_proud"]
 
 
-def test_cli_rejects_unknown_labels_with_the_valid_names(run, tmp_path):
+def test_cli_rejects_unknown_labels_with_the_valid_names(run, tmp_path, capsys):
     write_checkpoint(run, tmp_path / "run")
-    with pytest.raises(SmlibError, match="valid styles: angry, childlike, depressed, neutral"):
-        main(["sample", "--checkpoint", str(tmp_path / "run"), "--style", "grumpy", "--out", str(tmp_path / "o")])
+    assert main(["sample", "--checkpoint", str(tmp_path / "run"), "--style", "grumpy", "--out", str(tmp_path / "o")]) == 1
+    assert "valid styles: angry, childlike, depressed, neutral" in capsys.readouterr().err

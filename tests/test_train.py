@@ -16,26 +16,11 @@ import torch
 
 from smlib import cli, losses
 from smlib import train as T
-from smlib.data import PreparedData, WindowSet, load_dataset
+from smlib.data import PreparedData, load_dataset
+from smlib.windows import WindowSet
 from smlib.errors import CheckpointError, DataError, SmlibError
 from smlib.models import Denoiser, ModelConfig
-
-TINY = ModelConfig(width=16, width_mult=(1, 2), attention_levels=(1,), n_heads=2, cond_dim=32,
-                   head_width=16, norm_groups=8, disc_width=16)
-
-
-def tiny_config(**changes) -> T.TrainConfig:
-    base = T.TrainConfig(model=TINY, batch_size=8, lr=1e-3, max_steps=6, checkpoint_every=3,
-                         log_every=1, seed=3, device="cpu")
-    return dataclasses.replace(base, **changes)
-
-
-def subset(data: PreparedData, n: int) -> PreparedData:
-    """The first ``n`` training windows only (a fixed batch when ``n`` = batch size)."""
-    w = data.train
-    first = WindowSet(w.windows[:n], w.styles[:n], w.contents[:n], w.clips[:n])
-    return dataclasses.replace(data, train=first)
-
+from tiny import TINY, states_equal, subset, tiny_config
 
 @pytest.fixture(scope="module")
 def xia(bvh_dir: Path, tmp_path_factory) -> PreparedData:
@@ -50,59 +35,6 @@ def small(xia: PreparedData) -> PreparedData:
 @pytest.fixture(scope="module")
 def npz(xia: PreparedData, tmp_path_factory) -> Path:
     return subset(xia, 32).save(tmp_path_factory.mktemp("npz") / "small.npz")
-
-
-def states_equal(a: dict, b: dict) -> bool:
-    if isinstance(a, torch.Tensor):
-        return isinstance(b, torch.Tensor) and torch.equal(a, b)
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(states_equal(a[k], b[k]) for k in a)
-    if isinstance(a, (list, tuple)):
-        return len(a) == len(b) and all(states_equal(x, y) for x, y in zip(a, b))
-    return a == b
-
-
-# ----------------------------------------------------------------------------- config
-
-
-def test_presets_and_config_round_trip():
-    for name in T.PRESETS:
-        cfg = T.TrainConfig.preset(name)
-        assert cfg.lr == 2e-4 and cfg.betas == (0.9, 0.999) and cfg.eps == 1e-8  # Table 1
-        assert cfg.disc_lr == 1e-4 and cfg.ema_decay == 0.9999 and cfg.diffusion_steps == 1000
-        values = json.loads(json.dumps(cfg.to_dict()))
-        assert T.TrainConfig.from_dict(values) == cfg
-    assert T.TrainConfig.preset("gpu").batch_size == 128
-    gpu_losses, cpu_losses = T.TrainConfig.preset("gpu").losses, T.TrainConfig.preset("cpu").losses
-    assert gpu_losses == losses.LossWeights()  # the paper's Eq. 12 weights and Eqs. 9-10 as printed
-    assert (cpu_losses.physical_target, cpu_losses.velocity, cpu_losses.acceleration) == ("data", 30.0, 30.0)
-    with pytest.raises(SmlibError, match="valid presets: cpu, gpu"):
-        T.TrainConfig.preset("laptop")
-    with pytest.raises(SmlibError, match="unknown TrainConfig keys"):
-        T.TrainConfig.from_dict({"learning_rate": 1.0})
-    with pytest.raises(SmlibError, match="timestep_sampling"):
-        dataclasses.replace(T.TrainConfig(), timestep_sampling="stratified").validate()
-
-
-def test_fast_mode_shrinks_steps(monkeypatch):
-    monkeypatch.setenv("SMLIB_FAST", "0")
-    full = T.TrainConfig.preset("cpu").max_steps
-    monkeypatch.setenv("SMLIB_FAST", "1")
-    assert T.TrainConfig.preset("cpu").max_steps < full
-
-
-def test_switches_and_baselines_choose_the_terms():
-    cfg = T.TrainConfig(model=TINY)
-    assert T.active_terms(cfg) == ["noise", "root", "foot", "velocity", "acceleration", "adversarial"]
-    off = T.apply_switches(cfg, no_foot=True, no_root=True, no_physical=True, no_disc=True)
-    assert T.active_terms(off) == ["noise"]
-    ddpm = T.apply_switches(cfg, baseline="ddpm")
-    assert T.active_terms(ddpm) == ["noise"] and not ddpm.model.multitask
-    findlay = T.apply_switches(cfg, baseline="findlay")
-    assert T.active_terms(findlay) == ["noise", "adversarial"]
-    assert not findlay.model.multitask and findlay.model.attention_levels == ()
-    with pytest.raises(SmlibError, match="valid baselines: ddpm, findlay"):
-        T.apply_switches(cfg, baseline="mdm")
 
 
 def test_epoch_batches_reshuffle_and_shard():
@@ -131,9 +63,6 @@ def test_ema_warm_up_follows_the_reference_formula():
         expected = decay * expected + (1 - decay) * (n + 1)
         assert ema.model.weight.item() == pytest.approx(expected, rel=1e-6)
     assert not ema.model.training and not ema.model.weight.requires_grad
-
-
-# ----------------------------------------------------------------------------- training
 
 
 def test_losses_finite_and_decreasing_on_a_fixed_batch(small, tmp_path):
@@ -257,37 +186,6 @@ def test_baselines_train_and_diffuse_the_root(small, tmp_path, baseline):
     assert run.features(x0).shape == (2, 32, 132)
 
 
-# ----------------------------------------------------------------------------- loading
-
-
-def test_load_run_round_trip_and_data_check(xia, small, tmp_path):
-    T.train(tiny_config(max_steps=3), small, tmp_path, progress=False)
-    run = T.load_run(tmp_path / "checkpoint.pt")
-    state = T.load_checkpoint(tmp_path)
-    assert run.step == 3 and not run.model.training
-    assert states_equal(run.model.state_dict(), state["ema"])  # sampling uses the EMA weights
-    assert run.diffusion.steps == 1000 and run.history["step"].tolist() == [1, 2, 3]
-    np.testing.assert_array_equal(run.normalizer.mean, small.normalizer.mean)
-    out = run.model(torch.zeros(2, 104, 32), torch.tensor([0, 999]), torch.tensor([0, 8]),
-                    torch.tensor([1, 6]))
-    assert set(out) == {"eps", "root", "contacts", "root_velocity"}
-    assert run.features(out["eps"], out["root"], out["contacts"]).shape == (2, 32, 132)
-    smooth = run.features(out["eps"], out["root"], out["contacts"], out["root_velocity"])
-    assert smooth.shape == (2, 32, 132) and torch.isfinite(smooth).all()
-    T.check_data(run, small)
-    with pytest.raises(CheckpointError, match="hash"):
-        T.check_data(run, dataclasses.replace(small, data_hash="0" * 64))
-
-    slim = T.export_for_sampling(tmp_path, tmp_path / "pretrained")
-    assert slim.stat().st_size < 0.5 * (tmp_path / "checkpoint.pt").stat().st_size
-    light = T.load_run(slim.parent)
-    assert states_equal(light.model.state_dict(), run.model.state_dict()) and light.step == 3
-    assert light.history["step"].tolist() == [1, 2, 3]
-    with pytest.raises(CheckpointError, match="slim checkpoint"):
-        T.train(dataclasses.replace(light.config, max_steps=6), small, slim.parent, resume=True,
-                progress=False)
-
-
 def test_bad_checkpoints_and_folders(small, tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint file"):
         T.load_run(tmp_path / "nothing")
@@ -321,9 +219,6 @@ def test_bad_checkpoints_and_folders(small, tmp_path):
         T.train(cfg, dataclasses.replace(small, train=ninth_style), tmp_path / "odd", progress=False)
     with pytest.raises(SmlibError, match="unknown training preset"):
         T.TrainConfig.preset("tiny")
-
-
-# ----------------------------------------------------------------------------- CLI and DDP
 
 
 def test_cli_smoke(npz, tmp_path, capsys):
@@ -364,14 +259,3 @@ def test_ddp_two_ranks_end_identical(npz, tmp_path):
     model.load_state_dict(state["model"])
     assert T.parameter_digest(model) == digests[0]
 
-
-def test_the_pretrained_cpu_model_is_the_cpu_preset(monkeypatch):
-    """pretrained/cpu was made by `smlib train --preset cpu`: its config is the preset's, its
-    checkpoint loads, and its normaliser has the root-velocity unit its head needs."""
-    monkeypatch.delenv("SMLIB_FAST", raising=False)
-    folder = Path(__file__).resolve().parents[1] / "pretrained" / "cpu"
-    saved = json.loads((folder / "config.json").read_text())
-    assert saved == T.TrainConfig.preset("cpu").to_dict()
-    run = T.load_run(folder / "checkpoint.pt")
-    assert run.step == saved["max_steps"] and run.normalizer.root_velocity_std is not None
-    assert run.config.to_dict() == saved

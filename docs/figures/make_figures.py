@@ -6,14 +6,15 @@ from pathlib import Path
 from PIL import Image
 
 from smlib.plotting import filmstrip
-from smlib.sampling import generate, load_generator
+from smlib.runs import load_run
+from smlib.sampling import generate
 
 PAIRS = [("neutral", "walk"), ("depressed", "walk"), ("proud", "walk"), ("old", "walk"),
          ("angry", "kick"), ("childlike", "jump")]
 
 
 def main() -> None:
-    run = load_generator()  # pretrained/cpu/checkpoint.pt
+    run = load_run()  # the pretrained model shipped with smlib
     images = []
     for style, content in PAIRS:
         clip = generate(run, styles=[style], contents=[content], n=1, seed=3)[0]

@@ -1,0 +1,54 @@
+"""smlib.recipe: the presets, the config round trip, the variants of Tables 2-3."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from smlib import losses
+from smlib import train as T
+from smlib.errors import SmlibError
+from tiny import TINY
+
+
+def test_presets_and_config_round_trip():
+    for name in T.PRESETS:
+        cfg = T.TrainConfig.preset(name)
+        assert cfg.lr == 2e-4 and cfg.betas == (0.9, 0.999) and cfg.eps == 1e-8  # Table 1
+        assert cfg.disc_lr == 1e-4 and cfg.ema_decay == 0.9999 and cfg.num_timesteps == 1000
+        values = json.loads(json.dumps(cfg.to_dict()))
+        assert T.TrainConfig.from_dict(values) == cfg
+    assert T.TrainConfig.preset("gpu").batch_size == 128
+    gpu_losses, cpu_losses = T.TrainConfig.preset("gpu").losses, T.TrainConfig.preset("cpu").losses
+    assert gpu_losses == losses.LossWeights()  # the paper's Eq. 12 weights and Eqs. 9-10 as printed
+    assert (cpu_losses.physical_target, cpu_losses.velocity, cpu_losses.acceleration) == ("data", 30.0, 30.0)
+    with pytest.raises(SmlibError, match="valid presets: cpu, gpu"):
+        T.TrainConfig.preset("laptop")
+    with pytest.raises(SmlibError, match="unknown TrainConfig keys"):
+        T.TrainConfig.from_dict({"learning_rate": 1.0})
+    with pytest.raises(SmlibError, match="timestep_sampling"):
+        dataclasses.replace(T.TrainConfig(), timestep_sampling="stratified").validate()
+
+
+def test_fast_mode_shrinks_steps(monkeypatch):
+    monkeypatch.setenv("SMLIB_FAST", "0")
+    full = T.TrainConfig.preset("cpu").max_steps
+    monkeypatch.setenv("SMLIB_FAST", "1")
+    assert T.TrainConfig.preset("cpu").max_steps < full
+
+
+def test_switches_and_baselines_choose_the_terms():
+    cfg = T.TrainConfig(model=TINY)
+    assert T.active_terms(cfg) == ["noise", "root", "foot", "velocity", "acceleration", "adversarial"]
+    off = T.apply_switches(cfg, no_foot=True, no_root=True, no_physical=True, no_disc=True)
+    assert T.active_terms(off) == ["noise"]
+    ddpm = T.apply_switches(cfg, baseline="ddpm")
+    assert T.active_terms(ddpm) == ["noise"] and not ddpm.model.multitask
+    findlay = T.apply_switches(cfg, baseline="findlay")
+    assert T.active_terms(findlay) == ["noise", "adversarial"]
+    assert not findlay.model.multitask and findlay.model.attention_levels == ()
+    with pytest.raises(SmlibError, match="valid baselines: ddpm, findlay"):
+        T.apply_switches(cfg, baseline="mdm")
+

@@ -1,0 +1,67 @@
+"""smlib.runs: loading a run, the data check, slim checkpoints, the pretrained model."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from smlib import train as T
+from smlib.data import PreparedData, load_dataset
+from smlib.errors import CheckpointError
+from tiny import states_equal, subset, tiny_config
+
+
+@pytest.fixture(scope="module")
+def xia(bvh_dir: Path, tmp_path_factory) -> PreparedData:
+    return load_dataset(bvh_dir, progress=False, cache_dir=tmp_path_factory.mktemp("prepared"))
+
+
+@pytest.fixture(scope="module")
+def small(xia: PreparedData) -> PreparedData:
+    return subset(xia, 16)
+
+
+def test_load_run_round_trip_and_data_check(xia, small, tmp_path):
+    T.train(tiny_config(max_steps=3), small, tmp_path, progress=False)
+    run = T.load_run(tmp_path / "checkpoint.pt")
+    state = T.load_checkpoint(tmp_path)
+    assert run.step == 3 and not run.model.training
+    assert states_equal(run.model.state_dict(), state["ema"])  # sampling uses the EMA weights
+    assert run.diffusion.num_timesteps == 1000 and run.history["step"].tolist() == [1, 2, 3]
+    np.testing.assert_array_equal(run.normalizer.mean, small.normalizer.mean)
+    out = run.model(torch.zeros(2, 104, 32), torch.tensor([0, 999]), torch.tensor([0, 8]),
+                    torch.tensor([1, 6]))
+    assert set(out) == {"eps", "root", "contacts", "root_velocity"}
+    assert run.features(out["eps"], out["root"], out["contacts"]).shape == (2, 32, 132)
+    smooth = run.features(out["eps"], out["root"], out["contacts"], out["root_velocity"])
+    assert smooth.shape == (2, 32, 132) and torch.isfinite(smooth).all()
+    T.check_data(run, small)
+    with pytest.raises(CheckpointError, match="hash"):
+        T.check_data(run, dataclasses.replace(small, data_hash="0" * 64))
+
+    slim = T.export_for_sampling(tmp_path, tmp_path / "pretrained")
+    assert slim.stat().st_size < 0.5 * (tmp_path / "checkpoint.pt").stat().st_size
+    light = T.load_run(slim.parent)
+    assert states_equal(light.model.state_dict(), run.model.state_dict()) and light.step == 3
+    assert light.history["step"].tolist() == [1, 2, 3]
+    with pytest.raises(CheckpointError, match="slim checkpoint"):
+        T.train(dataclasses.replace(light.config, max_steps=6), small, slim.parent, resume=True,
+                progress=False)
+
+
+def test_the_pretrained_cpu_model_is_the_cpu_preset(monkeypatch):
+    """smlib/pretrained/cpu was made by `smlib train --preset cpu`: its config is the preset's, its
+    checkpoint loads, and its normaliser has the root-velocity unit its head needs."""
+    monkeypatch.delenv("SMLIB_FAST", raising=False)
+    folder = T.pretrained_dir()
+    saved = json.loads((folder / "config.json").read_text())
+    assert saved == T.TrainConfig.preset("cpu").to_dict()
+    run = T.load_run(folder / "checkpoint.pt")
+    assert run.step == saved["max_steps"] and run.normalizer.root_velocity_std is not None
+    assert run.config.to_dict() == saved
+
