@@ -19,6 +19,14 @@ os.environ.setdefault("SMLIB_FAST", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 
+def pytest_addoption(parser, pluginmanager) -> None:
+    """Without the notebooks extra (no nbval), accept pyproject's nbval options: no notebooks are run."""
+    if not pluginmanager.has_plugin("nbval"):
+        group = parser.getgroup("nbval", "nbval is not installed (pip install -e '.[notebooks]')")
+        group.addoption("--nbval-lax", action="store_true", help="ignored: nbval is not installed")
+        group.addoption("--nbval-current-env", action="store_true", help="ignored: nbval is not installed")
+
+
 def _need(path: Path | None, what: str) -> Path:
     if path is not None and path.exists():
         return path

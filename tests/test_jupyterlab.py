@@ -9,6 +9,10 @@ import time
 import urllib.request
 from pathlib import Path
 
+import pytest
+
+pytest.importorskip("jupyterlab", reason="JupyterLab comes with the notebooks extra: pip install -e '.[notebooks]'")
+
 ROOT = Path(__file__).resolve().parent.parent
 
 

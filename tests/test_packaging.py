@@ -1,41 +1,81 @@
 """pyproject.toml and environment.yml must describe the same dependencies."""
 
 import re
-import tomllib
+import sys
 from pathlib import Path
 
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # Python 3.10: the same parser, from the test extra
+    import tomli as tomllib
+
 ROOT = Path(__file__).resolve().parent.parent
-NAME = re.compile(r"^([A-Za-z0-9_.\-]+)\s*(.*)$")
+NAME = re.compile(r"^([A-Za-z0-9_.\-]+)(\[[^\]]*\])?\s*([^;]*)(;.*)?$")
+#: conda-forge names of packages that pip knows by another name.
+CONDA_TO_PIP = {"pytorch-cpu": "torch"}
 
 
 def _split(requirement: str) -> tuple[str, str]:
-    name, spec = NAME.match(requirement.strip()).groups()
+    """``name>=1.0; marker`` -> ``("name", ">=1.0")`` (extras and environment markers dropped)."""
+    name, _, spec, _ = NAME.match(requirement.strip()).groups()
     return name.lower().replace("_", "-"), spec.replace(" ", "")
 
 
+def _project() -> dict:
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+
+
+def _extra(name: str) -> list[str]:
+    """The requirements of an extra, with ``smlib[a,b]`` expanded to the extras it names."""
+    requirements = []
+    for requirement in _project()["optional-dependencies"][name]:
+        own = re.match(r"^smlib\[([^\]]+)\]$", requirement.strip())
+        requirements += [r for part in own.group(1).split(",") for r in _extra(part.strip())] if own else [requirement]
+    return requirements
+
+
 def _pyproject() -> dict[str, str]:
-    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    requirements = project["dependencies"] + project["optional-dependencies"]["dev"]
-    return dict(_split(r) for r in requirements)
+    return dict(_split(r) for r in _project()["dependencies"] + _extra("dev"))
 
 
 def _environment() -> dict[str, str]:
-    entries = re.findall(r"^\s*-\s+([^\s#][^#\n]*)$", (ROOT / "environment.yml").read_text(), re.M)
+    entries = re.findall(r"^\s*-\s+([^\s#][^#\n]*?)\s*(?:#.*)?$", (ROOT / "environment.yml").read_text(), re.M)
     skip = {"python", "pip", "conda-forge", "-e"}
     pairs = [_split(e) for e in entries if not e.startswith(("-e", "pip:")) and e.strip() != "pip:"]
-    return {name: spec for name, spec in pairs if name not in skip and not name.startswith("python")}
+    return {CONDA_TO_PIP.get(name, name): spec for name, spec in pairs if name not in skip and not name.startswith("python")}
 
 
 def test_same_dependencies_in_pyproject_and_environment():
     assert _pyproject() == _environment()
 
 
+def test_dev_is_test_plus_notebooks_and_each_stands_alone():
+    test, notebooks = _extra("test"), _extra("notebooks")
+    assert sorted(_extra("dev")) == sorted(test + notebooks)
+    assert {"pytest", "hypothesis", "bvhio", "tomli"} <= {_split(r)[0] for r in test}
+    assert {_split(r)[0] for r in notebooks} == {"jupyterlab", "nbval", "ipykernel", "nbformat", "nbconvert"}
+    tomli = next(r for r in test if r.startswith("tomli"))
+    assert tomli.replace(" ", "").endswith(";python_version<'3.11'")  # only where tomllib is missing
+
+
+def test_python_floor_matches_the_tomllib_fallback():
+    assert _project()["requires-python"] == ">=3.10"
+    assert re.search(r"^\s*-\s+python>=3\.10\s*$", (ROOT / "environment.yml").read_text(), re.M)
+
+
 def test_torch_range_admits_the_pinned_cpu_wheel():
-    spec = _pyproject()["torch"]
-    lower = re.search(r">=([\d.]+)", spec).group(1)
-    upper = re.search(r"<([\d.]+)", spec).group(1)
-    as_tuple = lambda v: tuple(int(p) for p in v.split("."))
-    assert as_tuple(lower) <= (2, 13, 0) < as_tuple(upper)
+    for spec in (_pyproject()["torch"], _environment()["torch"]):
+        lower = re.search(r">=([\d.]+)", spec).group(1)
+        upper = re.search(r"<([\d.]+)", spec).group(1)
+        as_tuple = lambda v: tuple(int(p) for p in v.split("."))
+        assert as_tuple(lower) <= (2, 13, 0) < as_tuple(upper)
+
+
+def test_conda_environment_asks_for_the_cpu_build_of_pytorch():
+    text = (ROOT / "environment.yml").read_text()
+    conda_part = text.split("- pip:")[0]
+    assert re.search(r"^\s*-\s+pytorch-cpu[<>=]", conda_part, re.M)  # conda-forge's CPU-only metapackage
+    assert not re.search(r"^\s*-\s+(torch|pytorch|pytorch-gpu|pytorch-cuda|cudatoolkit)\b(?!-cpu)", text, re.M)
 
 
 def test_ci_installs_pinned_torch_first_and_runs_the_readme_command():
