@@ -1,4 +1,4 @@
-"""Stick figures, animations and filmstrips of motion clips (matplotlib only, no ffmpeg).
+"""Stick figures, animations and filmstrips of motion clips (matplotlib), saved as GIF or MP4.
 
 Every function takes a *clip* in any of three forms:
 
@@ -9,17 +9,22 @@ Every function takes a *clip* in any of three forms:
 The world is Y-up; matplotlib's 3-D axes are Z-up, so a world point ``(x, y, z)`` is drawn at
 ``(x, -z, y)``. That is a proper rotation (no mirror image), and a character facing world +Z
 faces matplotlib's default camera. Left limbs are red, right limbs blue, planted feet orange.
+
+``to_jshtml``, ``save_gif`` and ``save_mp4`` play or save these animations anywhere; for a
+rotatable 3-D player in JupyterLab see ``smlib.viewer``.
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
 import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.animation import FuncAnimation, PillowWriter
+from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
 from matplotlib.figure import Figure
 
 from smlib.errors import SmlibError
@@ -59,12 +64,13 @@ def clip_contacts(clip: Any) -> np.ndarray | None:
     return array[:, 128:132] >= 0.5 if array.ndim == 2 and array.shape[1] == 132 else None
 
 
-def _to_mpl(points: np.ndarray) -> np.ndarray:
-    """World Y-up ``[..., 3]`` -> matplotlib Z-up ``[..., 3]``: ``(x, y, z) -> (x, -z, y)``."""
+def to_z_up(points: np.ndarray) -> np.ndarray:
+    """World Y-up ``[..., 3]`` -> Z-up ``[..., 3]`` (matplotlib, plotly): ``(x, y, z) -> (x, -z, y)``."""
     return np.stack([points[..., 0], -points[..., 2], points[..., 1]], axis=-1)
 
 
-def _bone_colors(parents: np.ndarray) -> list[str]:
+def bone_colors(parents: np.ndarray) -> list[str]:
+    """Colour of the bone ending at each joint ``[J]``: left limbs red, right limbs and the spine blue."""
     if len(parents) != len(JOINT_NAMES):
         return [RIGHT_COLOR] * len(parents)
     left = ("Left", "LHip", "LThumb")
@@ -76,7 +82,7 @@ class _Scene:
     """Framing of one clip in matplotlib coordinates: floor height, body height, path bounds."""
 
     def __init__(self, positions: np.ndarray):
-        points = _to_mpl(positions)  # [T, J, 3]
+        points = to_z_up(positions)  # [T, J, 3]
         self.floor = float(points[..., 2].min())
         self.height = max(float(points[..., 2].max()) - self.floor, 1e-6)
         self.root = points[:, 0, :2]  # [T, 2] ground track
@@ -132,7 +138,7 @@ def _prepare_axes(ax, scene: _Scene, title: str | None, floor: bool, follow: boo
 # ------------------------------------------------------------------------------ drawing
 def _bone_groups(parents: np.ndarray) -> dict[str, np.ndarray]:
     """Bones ``[n, 2]`` (parent, child) per colour: each colour is drawn as one broken polyline."""
-    colors = _bone_colors(parents)
+    colors = bone_colors(parents)
     groups: dict[str, list[tuple[int, int]]] = {}
     for j, p in enumerate(parents):
         if p >= 0:
@@ -142,7 +148,7 @@ def _bone_groups(parents: np.ndarray) -> dict[str, np.ndarray]:
 
 def _polyline(pose: np.ndarray, bones: np.ndarray) -> np.ndarray:
     """``[3 n, 3]`` matplotlib points: parent, child, NaN (a break) for each bone."""
-    points = _to_mpl(pose)[bones]  # [n, 2, 3]
+    points = to_z_up(pose)[bones]  # [n, 2, 3]
     gaps = np.full((len(bones), 1, 3), np.nan)
     return np.concatenate([points, gaps], axis=1).reshape(-1, 3)
 
@@ -171,11 +177,11 @@ def plot_pose(
     if floor or root_path is not None:
         points = pose if root_path is None else np.concatenate([pose, np.asarray(root_path, dtype=np.float64)])
         scene = _Scene(points[None])
-        scene.floor = float(_to_mpl(pose)[:, 2].min())
+        scene.floor = float(to_z_up(pose)[:, 2].min())
         if floor:
             _prepare_axes(ax, scene, None, True, False)
         if root_path is not None:
-            track = _to_mpl(np.asarray(root_path, dtype=np.float64))
+            track = to_z_up(np.asarray(root_path, dtype=np.float64))
             ax.plot(track[:, 0], track[:, 1], np.full(len(track), scene.floor), "--", color=PATH_COLOR, lw=1,
                     zorder=1, **_CLIP)
     groups = list(_bone_groups(np.asarray(parents)).items())
@@ -187,7 +193,7 @@ def plot_pose(
                           solid_capstyle="round", zorder=3)
         lines.append(line)
     if contacts is not None:
-        feet = _to_mpl(pose[list(FOOT_JOINTS)])[np.asarray(contacts) >= 0.5]
+        feet = to_z_up(pose[list(FOOT_JOINTS)])[np.asarray(contacts) >= 0.5]
         (dots,) = ax.plot(*feet.T, "o", color=CONTACT_COLOR, ms=4, alpha=alpha, zorder=4)
         lines.append(dots)
     return lines
@@ -195,8 +201,8 @@ def plot_pose(
 
 def plot_root_path(ax, positions: np.ndarray) -> None:
     """The root's ground track, dashed on the floor (the lowest point of the clip)."""
-    path = _to_mpl(np.asarray(positions)[:, 0])
-    ax.plot(path[:, 0], path[:, 1], np.full(len(path), _to_mpl(positions)[..., 2].min()), "--",
+    path = to_z_up(np.asarray(positions)[:, 0])
+    ax.plot(path[:, 0], path[:, 1], np.full(len(path), to_z_up(positions)[..., 2].min()), "--",
             color=PATH_COLOR, lw=1, zorder=1, **_CLIP)
 
 
@@ -227,7 +233,7 @@ class _Panel:
         for line, bones in zip(self.lines, self.groups):
             line.set_data_3d(*_polyline(self.positions[frame], bones).T)
         if self.contacts is not None:
-            feet = _to_mpl(self.positions[frame][list(FOOT_JOINTS)])[self.contacts[frame]]
+            feet = to_z_up(self.positions[frame][list(FOOT_JOINTS)])[self.contacts[frame]]
             self.lines[-1].set_data_3d(*feet.T)
         if self.follow:
             self.scene.apply(self.ax, self.scene.root[frame])
@@ -300,16 +306,42 @@ def to_jshtml(anim: FuncAnimation, embed_limit_mb: float = 20.0) -> Any:
     return HTML(html)
 
 
+def _save_atomically(anim: FuncAnimation, path: Path, writer: Any, dpi: int | None) -> Path:
+    """Write the animation to a temporary file beside ``path``, then move it into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(handle)
+    try:
+        anim.save(temporary, writer=writer, dpi=dpi)
+        os.replace(temporary, path)
+    finally:
+        Path(temporary).unlink(missing_ok=True)
+    return path
+
+
 def save_gif(anim: FuncAnimation, path: str | Path, fps: float | None = None, dpi: int | None = None) -> Path:
     """Write the animation as a GIF with Pillow (no ffmpeg needed); returns the path.
 
     ``fps`` defaults to the animation's own playback rate (30 fps / stride for ``animate``).
+    The file appears only once complete (written to a temporary file, then renamed).
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fps = fps if fps is not None else getattr(anim, "fps", 10)
-    anim.save(path, writer=PillowWriter(fps=fps), dpi=dpi)
-    return path
+    return _save_atomically(anim, Path(path), PillowWriter(fps=fps), dpi)
+
+
+def save_mp4(anim: FuncAnimation, path: str | Path, fps: float | None = None, dpi: int | None = None) -> Path:
+    """Write the animation as an H.264 MP4 (yuv420p, plays in browsers and editors); returns the path.
+
+    Uses the ffmpeg binary that the ``imageio-ffmpeg`` package ships, so no system ffmpeg is
+    needed. ``fps`` defaults to the animation's own playback rate, as for ``save_gif``; the
+    frame size is rounded to even pixels (H.264 needs it). The file appears only once complete.
+    """
+    import imageio_ffmpeg
+
+    fps = fps if fps is not None else getattr(anim, "fps", 10)
+    with matplotlib.rc_context({"animation.ffmpeg_path": imageio_ffmpeg.get_ffmpeg_exe()}):
+        writer = FFMpegWriter(fps=fps, codec="h264", extra_args=["-pix_fmt", "yuv420p"])
+        return _save_atomically(anim, Path(path), writer, dpi)
 
 
 # ------------------------------------------------------------------------------ static figures

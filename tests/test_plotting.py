@@ -1,5 +1,6 @@
 import gc
 import warnings
+from pathlib import Path
 
 import matplotlib
 
@@ -21,6 +22,7 @@ from smlib.plotting import (  # noqa: E402
     frame_count,
     plot_pose,
     save_gif,
+    save_mp4,
     to_jshtml,
 )
 from smlib.skeleton import PARENTS  # noqa: E402
@@ -95,6 +97,32 @@ def test_gif_is_written_with_every_frame(clip, tmp_path):
     path = save_gif(animate(clip[:6], size=1.5, dpi=40), tmp_path / "walk.gif")
     with Image.open(path) as image:
         assert image.format == "GIF" and image.n_frames == 6
+
+
+def test_mp4_is_h264_with_every_frame_and_written_atomically(clip, tmp_path, monkeypatch):
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
+    anim = animate_grid([clip[:9], clip[:5]], ncols=2, size=1.5, dpi=41)  # 123 x 61.5 px: odd sizes
+    path = save_mp4(anim, tmp_path / "out" / "walk.mp4")
+    assert path.read_bytes()[4:8] == b"ftyp"  # an ISO media file
+    frames = imageio_ffmpeg.read_frames(str(path))
+    meta = next(frames)
+    assert meta["codec"] == "h264" and meta["fps"] == pytest.approx(30.0)
+    assert meta["size"][0] % 2 == 0 and meta["size"][1] % 2 == 0  # H.264 needs even sizes
+    assert sum(1 for _ in frames) == 9
+    assert sorted(p.name for p in path.parent.iterdir()) == ["walk.mp4"]  # no temporary file left
+    # A failed write leaves the previous file in place and no temporary file behind.
+    before = path.read_bytes()
+
+    def fail(filename, *args, **kwargs):
+        Path(filename).write_bytes(b"half a movie")
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(anim, "save", fail)
+    with pytest.raises(RuntimeError, match="disk full"):
+        save_mp4(anim, path)
+    assert path.read_bytes() == before and sorted(p.name for p in path.parent.iterdir()) == ["walk.mp4"]
+    slow = save_mp4(animate(clip[:6], size=1.5, dpi=40), tmp_path / "slow.mp4", fps=10)
+    assert next(imageio_ffmpeg.read_frames(str(slow)))["fps"] == pytest.approx(10.0)
 
 
 def test_jshtml_and_filmstrip(clip):
