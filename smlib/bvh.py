@@ -117,6 +117,15 @@ class Motion:
         offsets = self.local_offsets()
         return forward_kinematics(self.rotations, self.root_positions, offsets, self.parents, return_rotations)
 
+    def scaled(self, factor: float) -> "Motion":
+        """The same motion with every length times ``factor`` (offsets, End Sites, root path,
+        translations), e.g. to change units; rotations and timing are untouched."""
+        if not np.isfinite(factor) or factor <= 0:
+            raise DataError(f"Motion.scaled factor {factor!r}: expected a positive finite number")
+        return Motion(self.joint_names, self.parents, self.offsets * factor, self.rotations, self.root_positions * factor,
+                      self.frame_time, {j: o * factor for j, o in self.end_sites.items()},
+                      {j: t * factor for j, t in self.translations.items()}, self.channels)
+
     def downsample(self, step: int) -> "Motion":
         """Every ``step``-th frame from frame 0, with the frame time scaled to match."""
         if int(step) != step or step < 1:
@@ -459,13 +468,17 @@ def _hierarchy_lines(motion: Motion, rotation_channels: list[str], fmt: str) -> 
     return lines
 
 
-def write_bvh(path: str | Path, motion: Motion, order: str = "zyx", decimals: int = 6) -> None:
+def write_bvh(path: str | Path, motion: Motion, order: str = "zyx", decimals: int = 6, scale: float = 1.0) -> None:
     """Write ``motion`` as a BVH file with Euler channels in ``order`` (``"zyx"``: Z Y X rotation).
 
     The root gets 6 channels (X/Y/Z position, then rotation), other joints 3 rotation channels,
     or 6 when they carry translations. Angles come from the quaternions by :func:`quat_to_euler`;
-    ``decimals`` digits after the point keep a round trip within about 1e-6.
+    ``decimals`` digits after the point keep a round trip within about 1e-6. ``scale``
+    multiplies every length written (offsets, End Sites, positions; :meth:`Motion.scaled`),
+    e.g. ``skeleton.UNIT_METRES`` to write metres; angles are never scaled.
     """
+    if scale != 1.0:
+        motion = motion.scaled(scale)
     order = order.lower()
     if order not in EULER_ORDERS:
         raise ValueError(f"write_bvh order {order!r}: expected one of {', '.join(EULER_ORDERS)}")

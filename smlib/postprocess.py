@@ -12,7 +12,7 @@ Paper section 4.1 applies "a Gaussian filter and inverse kinematics" to generate
   Unlike the reference (bug B11) the contacts are thresholded at 0.5, and feet are pinned at
   the height where they actually stand, not forced to y = 0.
 - ``foot_skating``: the metric, mean horizontal foot speed while in contact.
-- ``export_bvh``: features -> BVH on the CMU skeleton at 30 fps.
+- ``export_bvh``: features -> BVH on the CMU skeleton at 30 fps, in native units, metres or cm.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from smlib.bvh import Motion, write_bvh
 from smlib.errors import SmlibError
 from smlib.features import CONTACT_CHANNELS, POSITION_CHANNELS, ROTATION_CHANNELS, YAW_CHANNEL, features_to_motion
 from smlib.rotations import quat_mul, quat_normalize, quat_to_matrix
-from smlib.skeleton import FOOT_JOINTS
+from smlib.skeleton import FOOT_JOINTS, unit_scale
 
 #: The two leg chains of the CMU skeleton (upper leg, lower leg, foot, toe), left then right.
 #: IK rotates the first three joints of each; the last two are the contact joints (FOOT_JOINTS).
@@ -305,13 +305,17 @@ def remove_foot_skating(
 
 # ------------------------------------------------------------------------------------- export
 def export_bvh(clip: Any, path: str | Path, *, cleanup: bool = False, contacts: Any | None = None,
-               order: str = "zyx") -> Path:
+               order: str = "zyx", units: str = "native") -> Path:
     """Write a clip (features ``[T, 128|132]`` or a ``Motion``) as a BVH file; returns the path.
 
     Features are decoded onto the CMU skeleton at 30 fps (``features_to_motion``). With
     ``cleanup=True`` the foot skating is removed first (contacts from the features' channels,
-    or ``contacts [T, 4]``).
+    or ``contacts [T, 4]``). ``units`` sets the length unit written: ``"native"`` (the Xia/CMU
+    unit, 1/0.45 inch; a figure is about 24 units tall), ``"m"`` or ``"cm"``
+    (``skeleton.UNIT_SCALES``); only offsets and positions are scaled, never rotations.
+    See docs/export.md for opening the files in Blender.
     """
+    scale = unit_scale(units)
     if cleanup:
         motion = remove_foot_skating(clip, contacts)
     elif isinstance(clip, Motion):
@@ -320,5 +324,5 @@ def export_bvh(clip: Any, path: str | Path, *, cleanup: bool = False, contacts: 
         motion = features_to_motion(_check_features(_numpy(clip)))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_bvh(path, motion, order=order)
+    write_bvh(path, motion, order=order, scale=scale)
     return path

@@ -1,8 +1,24 @@
 """The 31-joint CMU skeleton of the Xia style data set, as constants.
 
 All 56 Xia BVH files share this hierarchy byte for byte (``tests/test_bvh.py`` checks it against
-:func:`smlib.bvh.read_bvh`). Units are the file's (the root stands about 16-17 units high), Y up,
-facing +Z at rest with the left side at +X.
+:func:`smlib.bvh.read_bvh`). Y up, facing +Z at rest with the left side at +X.
+
+Units are those of the CMU motion-capture skeleton, whose ASF files declare ``length 0.45``: one
+unit is 1/0.45 inch, ``UNIT_METRES`` = 0.05644 m. Measured on these files (the ``Head`` joint is
+the base of the skull: its End Site has zero length, so the top of the head is not represented):
+
+========================================  =======  ======  =======
+height                                     units    m       cm
+========================================  =======  ======  =======
+rest skeleton, toes to ``Head`` joint      23.88    1.348   134.8
+standing, floor to ``Head`` (neutral walk) 24.81    1.400   140.0
+root (``Hips``) above the floor, walking   17.24    0.973   97.3
+========================================  =======  ======  =======
+
+In metres the limbs are human-sized (thigh 0.40 m, shin 0.42 m, upper arm 0.28 m, forearm
+0.20 m) and the hips stand at 0.97 m, so the unit is plausible; the spine of this retargeted
+skeleton is short (hips to skull base 0.43 m), hence the 1.4 m to the ``Head`` joint. Other
+readings are not: 1 unit = 1 inch gives a 0.6 m figure, 1 unit = 1 m (Blender's) a 24 m one.
 
 The reference pipeline uses 21 of the 31 joints ("chosen") for positions only (foot contacts
 and facing); the other 10 have zero offset. Rotations of all 31 joints are kept.
@@ -13,6 +29,7 @@ from __future__ import annotations
 import numpy as np
 
 from .bvh import Motion
+from .errors import SmlibError
 
 JOINT_NAMES: tuple[str, ...] = (
     "Hips", "LHipJoint", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase",
@@ -58,8 +75,20 @@ ELBOWS: tuple[int, int] = (19, 26)  # LeftForeArm, RightForeArm
 #: Joints whose rotation is the identity in every Xia frame (their 20 channels never vary).
 CONSTANT_JOINTS: tuple[int, ...] = (16, 22, 23, 29, 30)
 
+#: Metres per BVH unit (1/0.45 inch, from the CMU ASF ``:units ... length 0.45``).
+UNIT_METRES = 0.0254 / 0.45
+#: Scale factor from BVH units to each unit ``export_bvh`` can write.
+UNIT_SCALES: dict[str, float] = {"native": 1.0, "m": UNIT_METRES, "cm": 100.0 * UNIT_METRES}
+
 #: The Euler order of every joint's channels in the Xia files (``Zrotation Yrotation Xrotation``).
 EULER_ORDER = "zyx"
+
+
+def unit_scale(units: str) -> float:
+    """Factor from BVH units to ``units`` (``"native"`` 1, ``"m"`` 0.05644, ``"cm"`` 5.644)."""
+    if units not in UNIT_SCALES:
+        raise SmlibError(f"units {units!r}: expected one of {', '.join(UNIT_SCALES)}")
+    return UNIT_SCALES[units]
 
 
 def cmu_motion(rotations: np.ndarray, root_positions: np.ndarray, frame_time: float = 1.0 / 30.0) -> Motion:

@@ -173,6 +173,21 @@ def test_round_trip_keeps_translations_and_end_sites(tmp_path: Path) -> None:
     assert np.abs(copy.world_positions() - motion.world_positions()).max() < 1e-6
 
 
+def test_scale_multiplies_lengths_and_leaves_angles_alone(tmp_path: Path) -> None:
+    motion = read_bvh(_write(tmp_path, SMALL))  # root, End Site and a joint with translations
+    write_bvh(tmp_path / "native.bvh", motion)
+    write_bvh(tmp_path / "scaled.bvh", motion, scale=0.25)
+    native, scaled = read_bvh(tmp_path / "native.bvh"), read_bvh(tmp_path / "scaled.bvh")
+    assert np.allclose(scaled.offsets, 0.25 * native.offsets, atol=1e-6) and np.allclose(scaled.end_sites[1], [0, 0.125, 0])
+    assert np.allclose(scaled.root_positions, 0.25 * native.root_positions, atol=1e-6)
+    assert np.allclose(scaled.translations[2], 0.25 * native.translations[2], atol=1e-6)
+    assert np.array_equal(scaled.rotations, native.rotations)
+    assert np.abs(scaled.world_positions() - 0.25 * native.world_positions()).max() < 1e-5
+    assert motion.scaled(2.0).scaled(0.5).offsets.tolist() == motion.offsets.tolist()
+    with pytest.raises(DataError, match=r"factor -1\.0: expected a positive"):
+        motion.scaled(-1.0)
+
+
 def test_write_rejects_joints_out_of_depth_first_order(tmp_path: Path) -> None:
     rotations = np.tile([1.0, 0, 0, 0], (1, 4, 1))
     motion = Motion(["a", "b", "c", "d"], [-1, 0, 0, 1], np.zeros((4, 3)), rotations, np.zeros((1, 3)))

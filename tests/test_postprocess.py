@@ -185,3 +185,39 @@ def test_export_bvh_round_trips_through_bvhio(walk, tmp_path):
     assert read_bvh(path).frame_time == pytest.approx(1 / 30, abs=1e-6)
     cleaned = export_bvh(walk[:20], tmp_path / "clean.bvh", cleanup=True)
     assert np.allclose(read_bvh(cleaned).world_positions(), remove_foot_skating(walk[:20]).world_positions(), atol=1e-3)
+
+
+@pytest.mark.parametrize("units, factor", [("m", 0.0254 / 0.45), ("cm", 2.54 / 0.45)])
+def test_export_in_metres_or_cm_scales_lengths_only(walk, tmp_path, units, factor):
+    bvhio = pytest.importorskip("bvhio")
+    native = export_bvh(walk[:15], tmp_path / "native.bvh")
+    scaled = export_bvh(walk[:15], tmp_path / f"{units}.bvh", units=units)
+    ours_native, ours_scaled = read_bvh(native), read_bvh(scaled)
+    assert np.allclose(ours_scaled.offsets, factor * ours_native.offsets, atol=1e-6)
+    assert np.array_equal(ours_scaled.rotations, ours_native.rotations)  # the same angle text
+    assert np.abs(ours_scaled.world_positions() - factor * ours_native.world_positions()).max() < 1e-5
+    angle_columns = lambda path: [line.split()[3:] for line in path.read_text().split("MOTION")[1].splitlines()[3:]]
+    assert angle_columns(scaled) == angle_columns(native)  # root position columns first, then only angles
+
+    def bvhio_positions(path):
+        root = bvhio.readAsHierarchy(str(path))
+        joints = [joint for joint, _, _ in root.layout()]
+        frames = []
+        for frame in range(15):
+            root.loadPose(frame)
+            frames.append([tuple(j.PositionWorld) for j in joints])
+        return np.array(frames)
+
+    theirs_native, theirs_scaled = bvhio_positions(native), bvhio_positions(scaled)
+    assert np.abs(theirs_native - features_to_motion(walk[:15]).world_positions()).max() < 1e-3
+    assert np.abs(theirs_scaled / factor - theirs_native).max() < 1e-4  # in native units: float32 and 6 decimals
+    height = theirs_scaled[..., 1].max(-1) - theirs_scaled[..., 1].min(-1)
+    assert np.allclose(height, factor * (theirs_native[..., 1].max(-1) - theirs_native[..., 1].min(-1)), rtol=1e-5)
+    if units == "m":
+        assert 1.2 < height.max() < 1.6  # a person, floor to head joint, in metres
+
+
+def test_export_rejects_unknown_units(walk, tmp_path):
+    with pytest.raises(SmlibError, match="units 'ft': expected one of native, m, cm"):
+        export_bvh(walk[:5], tmp_path / "x.bvh", units="ft")
+    assert not (tmp_path / "x.bvh").exists()
