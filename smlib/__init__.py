@@ -5,7 +5,8 @@ Style Transfer with Denoising Diffusion Probabilistic Models" (GRAPP 2023).
 
 Modules (one concept each): ``rotations``, ``bvh``, ``kinematics``, ``skeleton``, ``features``,
 ``data``, ``diffusion``, ``models``, ``losses``, ``train``, ``evaluate``, ``postprocess``,
-``plotting``, ``sampling``, ``ablation``, ``course``; ``config`` holds presets and fast mode.
+``plotting``, ``viewer``, ``sampling``, ``ablation``, ``course``; ``config`` holds presets and
+fast mode.
 """
 
 __version__ = "0.1.0"
