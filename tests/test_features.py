@@ -10,6 +10,7 @@ import pytest
 
 from smlib import skeleton
 from smlib.bvh import read_bvh, write_bvh
+from smlib.data import STYLES, parse_clip_name
 from smlib.errors import DataError
 from smlib.features import (
     facing_directions,
@@ -24,13 +25,7 @@ with warnings.catch_warnings():  # bvhio imports PyGLM the old way
     warnings.simplefilter("ignore", PendingDeprecationWarning)
     import bvhio
 
-PUNCH_STYLES = ("angry", "childlike", "depressed", "neutral", "old", "proud", "sexy", "strutting")
-
-
-@pytest.fixture(scope="module")
-def golden(reference_dir: Path) -> dict[str, np.ndarray]:
-    with np.load(reference_dir / "reference_features_full.npz") as data:
-        return {key: data[key] for key in data.files}
+GOLDEN = Path(__file__).resolve().parent / "golden"
 
 
 @pytest.fixture(scope="module")
@@ -39,13 +34,42 @@ def computed(bvh_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return {p.stem: motion_to_features(read_bvh(p), return_positions=True) for p in sorted(bvh_dir.glob("*.bvh"))}
 
 
-def test_all_channels_of_all_56_files_match_the_reference(computed, golden) -> None:
+def test_all_channels_match_the_reference(computed, reference_features, full_reference_dir) -> None:
+    """The 8 committed golden clips, and all 56 files when SMLIB_REFERENCE is set."""
     assert len(computed) == 56
-    for stem, (features, positions) in computed.items():
-        expected = golden[stem]
+    stems = [stem for stem in computed if stem in reference_features]
+    assert len(stems) == (56 if full_reference_dir else 8)
+    for stem in stems:
+        features, positions = computed[stem]
+        expected = reference_features[stem]
         assert features.shape == expected.shape == (len(expected), 132), stem
         assert np.abs(features - expected).max() < 1e-5, stem  # signs included
-        assert np.abs(positions - golden[f"{stem}__positions"]).max() < 1e-5, stem
+        assert np.abs(positions - reference_features[f"{stem}__positions"]).max() < 1e-5, stem
+
+
+def test_committed_golden_subset_covers_the_data_and_is_cut_from_the_reference(golden_subset, full_reference_dir) -> None:
+    clips = [key for key in golden_subset if "__" not in key]
+    names = [parse_clip_name(f"{stem}.bvh") for stem in clips]
+    assert {name.style for name in names} == set(STYLES)
+    assert {name.content for name in names} == {"walk", "run", "jump", "punch", "kick"}  # all the test split has
+    for stem in clips:
+        T = len(golden_subset[stem])
+        assert golden_subset[f"{stem}__phase"].shape == (T,) and golden_subset[f"{stem}__positions"].shape == (T, 31, 3)
+    punch = [key for key in golden_subset if key.startswith("punch_test__")]
+    assert len(punch) == 2 and all(golden_subset[key].shape[1] == 127 for key in punch)
+    assert sum(path.stat().st_size for path in GOLDEN.iterdir()) < 1_000_000
+    if full_reference_dir is None:
+        return
+    with np.load(full_reference_dir / "reference_features_full.npz") as full:
+        for key in golden_subset:
+            if not key.startswith("punch_test__"):
+                assert np.array_equal(golden_subset[key], full[key]), key
+    test = np.load(full_reference_dir / "reference_features_punch.npz", allow_pickle=True)["test"].item()
+    styles = list(test["meta"]["style"])
+    for key in punch:
+        assert np.array_equal(golden_subset[key], test["motion"][styles.index(key.split("__")[1].split("_")[0])]), key
+    for name in ("xia_full.info", "SHA256SUMS"):
+        assert (GOLDEN / name).read_bytes() == (full_reference_dir / name).read_bytes(), name
 
 
 def test_channel_layout(computed) -> None:
@@ -59,11 +83,10 @@ def test_channel_layout(computed) -> None:
     assert np.allclose(quats[:, list(skeleton.CONSTANT_JOINTS)], [1, 0, 0, 0])
 
 
-def test_punch_release_from_the_older_reference(bvh_dir: Path, reference_dir: Path) -> None:
+def test_punch_release_from_the_older_reference(bvh_dir: Path, punch_reference, full_reference_dir) -> None:
     """31 global-root quaternions + root xyz, every 4th frame, whole-clip mirror padding."""
-    test = np.load(reference_dir / "reference_features_punch.npz", allow_pickle=True)["test"].item()
-    assert len(test["motion"]) == len(PUNCH_STYLES)
-    for style, expected in zip(PUNCH_STYLES, test["motion"]):
+    assert len(punch_reference) == (8 if full_reference_dir else 2)
+    for style, expected in punch_reference.items():
         motion = read_bvh(bvh_dir / f"{style}_18_000.bvh").downsample(4)
         clip = np.concatenate([motion.rotations.reshape(motion.n_frames, -1), motion.root_positions], axis=1)
         padded = _pad_whole_clip(clip)
@@ -77,11 +100,14 @@ def _pad_whole_clip(clip: np.ndarray) -> np.ndarray:
     return np.pad(clip, (((missing + 1) // 2, missing // 2), (0, 0)), mode="symmetric")
 
 
-def test_gait_phase_matches_the_reference(computed, golden) -> None:
-    for stem, (features, _) in computed.items():
+def test_gait_phase_matches_the_reference(computed, reference_features) -> None:
+    stems = [stem for stem in computed if stem in reference_features]
+    assert len(stems) >= 8
+    for stem in stems:
+        features = computed[stem][0]
         phase = gait_phase(features[:, 128:])
         assert phase.shape == (len(features),)
-        assert np.abs(phase - golden[f"{stem}__phase"]).max() < 1e-9, stem
+        assert np.abs(phase - reference_features[f"{stem}__phase"]).max() < 1e-9, stem
 
 
 def test_gait_phase_rules_on_hand_made_contacts() -> None:

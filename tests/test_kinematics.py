@@ -46,8 +46,8 @@ def test_bad_parents_are_rejected() -> None:
         forward_kinematics(rotations, root, np.zeros((3, 3)), [-1, 0])
 
 
-def test_golden_positions(bvh_dir: Path, reference_dir: Path) -> None:
-    golden = np.load(reference_dir / "reference_features_full.npz")
+def test_golden_positions(bvh_dir: Path, reference_features) -> None:
+    golden = reference_features
     for stem in ("angry_13_000", "neutral_01_000", "sexy_22_000"):
         motion = read_bvh(bvh_dir / f"{stem}.bvh").downsample(4)
         positions = forward_kinematics(motion.rotations, motion.root_positions, motion.offsets, motion.parents)
