@@ -253,7 +253,7 @@ class PreparedData:
         try:
             sets = {split: WindowSet(*(arrays[f"{split}_{k}"] for k in WINDOW_FIELDS)) for split in SPLITS}
             stats = {k: arrays[f"normalizer_{k}"] for k in ("mean", "std", "constant", "std_floor",
-                                                           "root_velocity_std")}
+                                                           "root_velocity_std", "local_velocity_std")}
             clips = np.split(arrays["clip_features"], np.cumsum(arrays["clip_lengths"])[:-1])
             return cls(
                 clip_names=[str(n) for n in arrays["clip_names"]], clips=clips,

@@ -137,6 +137,40 @@ def _raw_quat_norms(normalizer: Normalizer, rot: torch.Tensor) -> torch.Tensor:
     return full.reshape(len(rot), N_ROTATION // 4, 4, -1)[:, joints].norm(dim=2)
 
 
+@torch.no_grad()
+def denoising_error(run: Run, windows: WindowSet, timesteps: Any = (0, 10, 25, 50, 100, 200, 400, 700, 999),
+                    seed: int = 0, batch_size: int = 256) -> dict[str, np.ndarray]:
+    """How well the model's one-step estimate ``x0_hat`` recovers real windows noised to level ``t``.
+
+    Each window (raw ``[N, T, 132]``, e.g. ``data.heldout.unpadded()``) is encoded (``Run.encode``),
+    noised with Eq. 7 at every ``t`` (one seeded noise per window, the same at every level) and
+    denoised once under its own labels. Returns ``timesteps [K]``, ``error [K]`` (root mean square
+    of ``x0_hat - x0`` over the diffused channels, in z-score units) and ``input_noise [K]``
+    (``sqrt(1 - alpha_bar_t)``, the RMS error of the noisy input itself, up to the ``a`` scale):
+    an estimate that improves on what it was given has ``error < input_noise``. Taught in
+    notebooks/03, section 4.
+    """
+    x0, _ = run.encode(windows.windows)
+    noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(seed)).to(x0.device)
+    styles = torch.as_tensor(windows.styles, device=x0.device)
+    contents = torch.as_tensor(windows.contents, device=x0.device)
+    kind = run.model.prediction
+    errors = []
+    for t in timesteps:
+        squared = 0.0
+        for first in range(0, len(x0), batch_size):
+            part = slice(first, first + batch_size)
+            t_batch = torch.full((len(x0[part]),), int(t), dtype=torch.long, device=x0.device)
+            x_t = run.diffusion.q_sample(x0[part], t_batch, noise[part])
+            prediction = run.model(x_t, t_batch, styles[part], contents[part])[kind]
+            x0_hat = run.diffusion.convert(prediction, x_t, t_batch, kind, "x0")
+            squared += float((x0_hat - x0[part]).double().square().sum())
+        errors.append(math.sqrt(squared / x0.numel()))
+    grid = np.asarray(timesteps, dtype=np.int64)
+    return {"timesteps": grid, "error": np.asarray(errors),
+            "input_noise": run.diffusion.sqrt_one_minus_alphas_cumprod[grid].numpy()}
+
+
 # ----------------------------------------------------------------------------------------------
 # The evaluation
 # ----------------------------------------------------------------------------------------------
@@ -328,6 +362,117 @@ def evaluate_model(run: Run, data: PreparedData, classifiers: Classifiers | str 
 
 
 # ----------------------------------------------------------------------------------------------
+# Style transfer that keeps the clip
+# ----------------------------------------------------------------------------------------------
+
+
+def clip_predictions(classifiers: Classifiers, clips: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(content, style) labels ``[N]`` of whole clips ``[T_i, 132]``: the classifiers' probabilities
+    averaged over each clip's 32-frame windows (``windows.make_windows``)."""
+    from smlib.windows import make_windows
+
+    windows = [make_windows(clip) for clip in clips]
+    x = classifier_input(classifiers.normalizer, np.concatenate(windows))
+    with torch.no_grad():
+        probabilities = [torch.softmax(net.eval()(x), -1).numpy() for net in (classifiers.content, classifiers.style)]
+    bounds = np.cumsum([0] + [len(w) for w in windows])
+    return tuple(np.array([p[a:b].mean(0).argmax() for a, b in zip(bounds[:-1], bounds[1:])])
+                 for p in probabilities)
+
+
+def _second_take(data: PreparedData, index: int) -> np.ndarray | None:
+    """Another take of clip ``index``'s motion (same style and file index), if the data has one."""
+    from smlib.xia import parse_clip_name
+
+    name = parse_clip_name(data.clip_names[index] + ".bvh")
+    for other, stem in enumerate(data.clip_names):
+        clip = parse_clip_name(stem + ".bvh")
+        if other != index and (clip.style, clip.file_index) == (name.style, name.file_index):
+            return data.clips[other]
+    return None
+
+
+def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | str | Path | None = None,
+                      t0s: tuple[float, ...] = (0.1, 0.25, 0.5, 0.75), methods: tuple[str, ...] = ("sdedit", "inversion"),
+                      split: str = "heldout", sampling_steps: int = 50, keep_root: bool = True,
+                      root_guidance: float = 0.0, seed: int = 0, say: Callable[[str], None] = print) -> dict[str, Any]:
+    """Style transfer of every ``split`` clip into all 8 styles, for every ``t0`` and method.
+
+    For each result, next to its source: the target-style and content accuracy of the project's
+    classifiers (``clip_predictions``), the F1 of its foot-contact frames (found from its joint
+    positions by the data's rule) against the source's, the mean distance of its ground path to
+    the source's, and its pose distance to the source (``metrics.pose_distance``) with, where the
+    data has a second take of the same motion, that distance divided by the two real takes'.
+    Returns ``rows`` (one per method and t0, means over clips and styles, and the same for the
+    results whose style is the source's own: ``same_*``) and ``clips`` (every result). Taught in
+    notebooks/06, section 9.
+    """
+    from smlib.editing import transfer
+    from smlib.features import foot_contacts
+    from smlib.metrics import contact_f1, pose_distance, root_path_error
+    from smlib.xia import STYLES
+
+    check_data(run, data)
+    classifiers = resolve_classifiers(data, classifiers, getattr(run, "path", None) and Path(run.path).parent, say=say)
+    indices = np.flatnonzero(data.clip_split == split)
+    if not len(indices):
+        raise EvaluationError(f"the data has no {split} clips")
+    records = []
+    start = time.perf_counter()
+    for index in indices:
+        source = data.clips[index]
+        if len(source) < 2 * run.config.model.time_multiple:
+            continue
+        style, content = int(data.clip_styles[index]), int(data.clip_contents[index])
+        other = _second_take(data, index)
+        takes = pose_distance(source, other) if other is not None else float("nan")
+        for method in methods:
+            for t0 in t0s:
+                out = transfer(run, source, "all", t0, method=method, content=content, source_style=style,
+                               sampling_steps=sampling_steps, keep_root=keep_root, root_guidance=root_guidance,
+                               seed=seed)
+                predicted_content, predicted_style = clip_predictions(classifiers, list(out))
+                contacts = [foot_contacts(p) for p in joint_positions(out)]
+                for target, result in enumerate(out):
+                    distance = pose_distance(result, source)
+                    records.append({
+                        "clip": data.clip_names[index], "method": method, "t0": t0, "style": STYLES[target],
+                        "same_style": target == style, "style_correct": bool(predicted_style[target] == target),
+                        "content_correct": bool(predicted_content[target] == content),
+                        "contact_f1": contact_f1(contacts[target], source[:, CONTACT_CHANNELS]),
+                        "root_path_error": root_path_error(result, source), "pose_distance": distance,
+                        "pose_distance_takes": takes, "pose_ratio": distance / takes if takes > 0 else float("nan"),
+                    })
+    rows = []
+    for method in methods:
+        for t0 in t0s:
+            mine = [r for r in records if r["method"] == method and r["t0"] == t0]
+            same = [r for r in mine if r["same_style"]]
+            row = {"method": method, "t0": t0, "n": len(mine)}
+            for prefix, group in (("", mine), ("same_", same)):
+                for key, value in (("style_accuracy", "style_correct"), ("content_accuracy", "content_correct"),
+                                   ("contact_f1", "contact_f1"), ("root_path_error", "root_path_error"),
+                                   ("pose_distance", "pose_distance"), ("pose_ratio", "pose_ratio")):
+                    values = np.array([float(r[value]) for r in group])
+                    row[prefix + key] = float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
+            rows.append(row)
+    return jsonable({"split": split, "sampling_steps": sampling_steps, "keep_root": keep_root,
+                     "root_guidance": root_guidance, "seconds": time.perf_counter() - start, "rows": rows,
+                     "clips": records})
+
+
+def format_transfer(result: dict[str, Any]) -> str:
+    """The rows of ``evaluate_transfer`` as a text table."""
+    keys = ("style_accuracy", "content_accuracy", "contact_f1", "root_path_error", "pose_distance", "pose_ratio",
+            "same_pose_distance", "same_pose_ratio")
+    lines = [f"{'method':10} {'t0':>5} " + " ".join(f"{k:>18}" for k in keys)]
+    for row in result["rows"]:
+        cells = " ".join(f"{row[k]:18.3f}" if row.get(k) is not None else f"{'n/a':>18}" for k in keys)
+        lines.append(f"{row['method']:10} {row['t0']:5.2f} {cells}")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------
 # CLI: smlib evaluate
 # ----------------------------------------------------------------------------------------------
 
@@ -382,6 +527,11 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dump-features", help="write the real and generated content features to this .npz")
     parser.add_argument("--seed", type=int, default=0, help="seed of the generated windows' noise")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, ...")
+    parser.add_argument("--transfer", action="store_true",
+                        help="measure style transfer instead: every clip of --split into all 8 styles, at each "
+                             "--t0 and method (target style, content, contact F1, root path error, pose distance)")
+    parser.add_argument("--t0", type=float, nargs="+", default=[0.1, 0.25, 0.5, 0.75], help="transfer noise levels")
+    parser.add_argument("--root-guidance", type=float, default=0.0, help="transfer: RootGuidance scale (0: off)")
 
 
 def cli_main(args: argparse.Namespace) -> int:
@@ -393,6 +543,13 @@ def cli_main(args: argparse.Namespace) -> int:
     run = load_run(args.checkpoint, device=args.device)
     data = load_dataset(args.data, validation="validation" in run.data_split, progress=False)
     steps = budget(50, 10) if args.sampling_steps is None else args.sampling_steps
+    if args.transfer:
+        result = evaluate_transfer(run, data, args.classifiers, t0s=tuple(args.t0), split=args.split,
+                                   sampling_steps=steps, root_guidance=args.root_guidance, seed=args.seed)
+        atomic_write_json(args.out, result)
+        print(format_transfer(result))
+        print(f"wrote {args.out}")
+        return 0
     metrics = evaluate_model(run, data, args.classifiers, n_samples=args.n_samples, sampler=args.sampler,
                              sampling_steps=steps, seed=args.seed, features_path=args.dump_features,
                              split=args.split, windows=args.windows)

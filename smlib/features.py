@@ -34,6 +34,7 @@ Reference quirks kept on purpose, so that the features match the reference bit f
 from __future__ import annotations
 
 import numpy as np
+import torch
 from scipy.ndimage import gaussian_filter1d
 
 from . import skeleton
@@ -130,6 +131,22 @@ def features_to_motion(features: np.ndarray, frame_time: float = 1.0 / 30.0) -> 
     rotations = quat_normalize(features[:, ROTATION_CHANNELS].reshape(len(features), skeleton.N_JOINTS, 4))
     rotations[:, 0] = quat_normalize(quat_mul(yaw_quat(features[:, YAW_CHANNEL]), rotations[:, 0]))
     return skeleton.cmu_motion(rotations, features[:, POSITION_CHANNELS].copy(), frame_time)
+
+
+def joint_positions(features, n_joints: int = skeleton.N_JOINTS):
+    """World joint positions ``[..., T, n_joints, 3]`` of feature frames ``[..., T, 128|132]``.
+
+    The same pose as ``features_to_motion(...).world_positions()``, for any batch shape and on
+    numpy arrays or torch tensors (differentiable: the trainer's foot-skate term uses it).
+    ``n_joints`` keeps the first joints only (every parent comes before its child): 11 is the
+    root and both legs down to the toes.
+    """
+    xp = torch if isinstance(features, torch.Tensor) else np
+    rotations = quat_normalize(features[..., ROTATION_CHANNELS].reshape(*features.shape[:-1], skeleton.N_JOINTS, 4))
+    root = quat_normalize(quat_mul(yaw_quat(features[..., YAW_CHANNEL]), rotations[..., 0, :]))
+    rotations = xp.concatenate([root[..., None, :], rotations[..., 1:n_joints, :]], axis=-2)
+    return forward_kinematics(rotations, features[..., POSITION_CHANNELS], skeleton.OFFSETS[:n_joints],
+                              skeleton.PARENTS[:n_joints])
 
 
 def gait_phase(contacts: np.ndarray) -> np.ndarray:

@@ -23,9 +23,9 @@ from smlib.config import dataclass_from_dict
 from smlib.errors import SmlibError
 
 #: Eq. 12's terms, in the order the trainer logs them.
-TERMS = ("noise", "root", "foot", "velocity", "acceleration", "adversarial")
+TERMS = ("noise", "root", "foot", "velocity", "acceleration", "foot_skate", "adversarial")
 #: Terms that need the multi-task heads.
-HEAD_TERMS = ("root", "foot")
+HEAD_TERMS = ("root", "foot", "foot_skate")
 
 
 def _same_shape(pred: Tensor, target: Tensor, name: str) -> None:
@@ -111,6 +111,28 @@ def acceleration_loss(x0_hat: Tensor, target: Tensor | None = None) -> Tensor:
     return acceleration.square().mean()
 
 
+def foot_skate_loss(feet: Tensor, contacts: Tensor, weight: Tensor | None = None) -> Tensor:
+    """How far planted feet slide: mean squared horizontal step of the contact joints while in contact.
+
+    ``feet [B, T, 4, 3]``: world positions of the four contact joints (left ankle, left toe, right
+    ankle, right toe) of the estimate (rotations from x0_hat, root from the root head; see
+    ``features.joint_positions``); ``contacts [B, 4, T]``: the clip's own 0/1 contacts. A step
+    from frame t-1 to t counts where the clip has the foot down at both frames; the mean is over
+    those steps (BVH units^2 per frame^2). ``weight [B]`` scales each clip (the trainer's
+    alpha_bar_t). Not in the paper: it ties the legs to the root head's path, which Eqs. 5-6
+    train apart (decision D10). Taught in notebooks/04, section 3c.
+    """
+    if feet.shape[-2:] != (4, 3) or contacts.shape != (feet.shape[0], 4, feet.shape[1]):
+        raise SmlibError(f"foot_skate_loss: feet {tuple(feet.shape)} must be [B, T, 4, 3] and contacts "
+                         f"{tuple(contacts.shape)} [B, 4, T]")
+    step = feet[:, 1:, :, 0::2] - feet[:, :-1, :, 0::2]  # [B, T-1, 4, 2]: x and z
+    planted = (contacts[:, :, 1:] * contacts[:, :, :-1]).transpose(1, 2).to(step.dtype)  # [B, T-1, 4]
+    squared = step.square().sum(-1) * planted
+    if weight is not None:
+        squared = squared * weight.reshape(-1, 1, 1)
+    return squared.sum() / planted.sum().clamp_min(1.0)
+
+
 def discriminator_loss(d_real: Tensor, d_fake: Tensor) -> Tensor:
     """Eq. 11 (LSGAN): ``mean (D(real) - 1)^2 + mean D(fake)^2``; what the discriminator minimises.
 
@@ -147,7 +169,7 @@ class LossWeights:
 
     ``noise`` = lambda_1, ``foot`` = lambda_2, ``root`` = lambda_3, ``adversarial`` = lambda_4,
     ``velocity`` = lambda_5, ``acceleration`` = lambda_6. The switches turn terms off:
-    ``use_foot``, ``use_root``, ``use_physical`` (velocity and acceleration) and
+    ``use_foot``, ``use_root``, ``use_physical`` (velocity, acceleration and foot skating) and
     ``use_discriminator`` (when off, the trainer need not run the discriminator at all).
     ``physical_target="zero"`` is Eqs. 9-10 as printed (every velocity pulled to zero);
     ``"data"`` compares the estimate's velocities and accelerations with the clip's, which
@@ -161,6 +183,7 @@ class LossWeights:
     adversarial: float = 1.0
     velocity: float = 0.01
     acceleration: float = 0.01
+    foot_skate: float = 0.0  # not in the paper (0 = off); see foot_skate_loss
     use_foot: bool = True
     use_root: bool = True
     use_physical: bool = True
@@ -188,7 +211,8 @@ class LossWeights:
     def enabled(self, term: str) -> bool:
         """Whether ``term`` (one of ``TERMS``) is part of the total."""
         switch = {"foot": self.use_foot, "root": self.use_root, "velocity": self.use_physical,
-                  "acceleration": self.use_physical, "adversarial": self.use_discriminator}
+                  "acceleration": self.use_physical, "foot_skate": self.use_physical,
+                  "adversarial": self.use_discriminator}
         if term not in TERMS:
             raise SmlibError(f"unknown loss term {term!r}; expected one of {TERMS}")
         return switch.get(term, True)

@@ -19,7 +19,7 @@ Everything here is plain numpy (and torch for distances); nothing trains or samp
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import scipy.linalg
@@ -27,8 +27,7 @@ import scipy.spatial
 import torch
 
 from smlib.errors import EvaluationError, SmlibError
-from smlib.features import features_to_motion
-from smlib.kinematics import forward_kinematics
+from smlib import features
 from smlib.layout import GROUND_CHANNELS
 from smlib.skeleton import FOOT_JOINTS
 
@@ -244,11 +243,9 @@ def matched_real_floor(train_feats: Any, heldout_feats: Any, train_labels: tuple
 
 
 def joint_positions(raw: np.ndarray) -> np.ndarray:
-    """World joint positions ``[N, T, 31, 3]`` of raw feature windows ``[N, T, 128|132]``."""
-    motions = [features_to_motion(clip) for clip in raw]
-    rotations = np.stack([m.rotations for m in motions])
-    roots = np.stack([m.root_positions for m in motions])
-    return forward_kinematics(rotations, roots, motions[0].offsets, motions[0].parents)
+    """World joint positions ``[N, T, 31, 3]`` of raw feature windows ``[N, T, 128|132]``
+    (``features.joint_positions``)."""
+    return features.joint_positions(np.asarray(raw, np.float64))
 
 
 def jitter(positions: np.ndarray, fps: float = FPS) -> float:
@@ -305,3 +302,58 @@ def foot_skating(positions: Any, contacts: Any, fps: float = FPS, foot_joints: t
     speed = np.linalg.norm(np.diff(feet, axis=-3), axis=-1) * fps  # [..., T-1, 4]
     planted = contacts[..., 1:, :] & contacts[..., :-1, :]
     return float(speed[planted].mean()) if planted.any() else 0.0
+
+
+# ----------------------------------------------------------------------------------------------
+# Keeping a clip: style transfer, editing (notebook 06, section 9)
+# ----------------------------------------------------------------------------------------------
+
+
+def local_positions(raw: np.ndarray) -> np.ndarray:
+    """Joint positions ``[..., T, 31, 3]`` relative to the root and to the facing: the pose alone.
+
+    The root's ground position, height and yaw are set to zero before forward kinematics, so two
+    clips that walk different paths but move their limbs alike come out alike.
+    """
+    still = np.array(raw, dtype=np.float64)
+    still[..., 124:128] = 0.0
+    return features.joint_positions(still)
+
+
+def pose_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean joint distance (units) between two clips' poses (``local_positions``), frame by frame
+    over the frames both have: ``[T_a, 132]`` vs ``[T_b, 132]``, or batches ``[..., T, 132]``."""
+    n = min(np.shape(a)[-2], np.shape(b)[-2])
+    pa, pb = local_positions(np.asarray(a)[..., :n, :]), local_positions(np.asarray(b)[..., :n, :])
+    return float(np.linalg.norm(pa - pb, axis=-1).mean())
+
+
+def root_path_error(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean distance (units) between two clips' ground paths (root x, z) over their common frames."""
+    n = min(np.shape(a)[-2], np.shape(b)[-2])
+    ga = np.asarray(a)[..., :n, list(GROUND_CHANNELS)]
+    gb = np.asarray(b)[..., :n, list(GROUND_CHANNELS)]
+    return float(np.linalg.norm(ga - gb, axis=-1).mean())
+
+
+def contact_f1(predicted: np.ndarray, reference: np.ndarray) -> float:
+    """F1 score of the contact frames ``predicted`` against ``reference`` (``[..., T, 4]``, >= 0.5 = down),
+    pooled over feet and frames: how well a result's footfalls keep the source's timing."""
+    n = min(np.shape(predicted)[-2], np.shape(reference)[-2])
+    p = np.asarray(predicted)[..., :n, :] >= 0.5
+    r = np.asarray(reference)[..., :n, :] >= 0.5
+    true_positive = float((p & r).sum())
+    denominator = float(p.sum() + r.sum())
+    return 2 * true_positive / denominator if denominator else 1.0
+
+
+def seam_jitter(positions: np.ndarray, seams: Sequence[int], radius: int = 2, fps: float = FPS) -> tuple[float, float]:
+    """Jitter (``jitter``'s units) at the frames within ``radius`` of each seam, and everywhere else.
+
+    ``positions [N, T, J, 3]``; ``seams``: first frame of each joined piece. A seam that shows
+    has a larger first number than second."""
+    accel = np.abs(np.diff(np.asarray(positions), n=2, axis=1)).mean(axis=(0, 2, 3)) * fps**2  # [T - 2]
+    near = np.zeros(len(accel), bool)
+    for seam in seams:
+        near[max(seam - 1 - radius, 0): seam - 1 + radius + 1] = True
+    return float(accel[near].mean()) if near.any() else float("nan"), float(accel[~near].mean())

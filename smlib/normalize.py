@@ -59,6 +59,42 @@ def _unit_quaternions(x: Array) -> Array:
     return _concat([(quats / norm).reshape(rotations.shape), x[..., N_ROTATION:, :]], axis=-2)
 
 
+ROOT_FRAMES = ("world", "local")
+
+
+def _to_local(steps: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    """World steps ``[B, 3, N]`` (x, y, z) -> (forward, up, left) in the frame facing ``yaw [B, 1, N]``.
+
+    Facing ``yaw`` means forward ``(sin yaw, 0, cos yaw)`` (the features' ``atan2(f_x, f_z)``) and
+    left ``(cos yaw, 0, -sin yaw)``.
+    """
+    dx, dy, dz = steps[:, 0:1], steps[:, 1:2], steps[:, 2:3]
+    sin, cos = yaw.sin(), yaw.cos()
+    return torch.cat([dx * sin + dz * cos, dy, dx * cos - dz * sin], dim=1)
+
+
+def _to_world(steps: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    """The inverse of ``_to_local``."""
+    forward, dy, left = steps[:, 0:1], steps[:, 1:2], steps[:, 2:3]
+    sin, cos = yaw.sin(), yaw.cos()
+    return torch.cat([forward * sin + left * cos, dy, forward * cos - left * sin], dim=1)
+
+
+def root_steps(raw: torch.Tensor, frame: str = "world") -> torch.Tensor:
+    """Per-frame steps ``[B, 4, T - 1]`` of a raw root ``[B, 4, T]`` (x, y, z, yaw).
+
+    ``"world"``: the x, y, z and yaw steps (the yaw step wrapped to (-pi, pi]). ``"local"``: the
+    position step from frame t - 1 to t expressed as (forward, up, left) of the body's facing at
+    t - 1, then the yaw step: what the pose itself can tell (how fast, which way it turns).
+    """
+    if frame not in ROOT_FRAMES:
+        raise DataError(f"root frame {frame!r}; expected one of {', '.join(ROOT_FRAMES)}")
+    steps = raw.diff(dim=-1)
+    turn = _wrap_angle(steps[:, 3:])
+    position = steps[:, :3] if frame == "world" else _to_local(steps[:, :3], raw[:, 3:, :-1])
+    return torch.cat([position, turn], dim=1)
+
+
 @dataclass
 class Normalizer:
     """Per-channel z-scores of the 128 motion channels (124 quaternion + root x, y, z, yaw).
@@ -72,15 +108,21 @@ class Normalizer:
     channels whose training values never change (identity joints: their z-score is always 0);
     ``active`` lists the other rotation channels, the ones the diffusion model sees.
 
-    ``root_velocity_std`` is the spread of the root's per-frame steps (x, y, z, wrapped yaw):
-    the unit of the root-velocity head (``root_velocity``, ``integrate_root``).
+    The root-velocity head predicts the root's per-frame steps in one of two frames
+    (``ModelConfig.root_frame``): ``"world"`` (x, y, z, yaw steps) or ``"local"`` (the step
+    forward and to the left of where the body faces, the height step and the turn). The pose
+    tells how fast the body moves forward and turns, but nothing in it says which world
+    direction it faces, so only the local steps are observable (decision D13).
+    ``root_velocity_std`` and ``local_velocity_std`` are the spreads of the steps in each frame:
+    the head's units (``root_velocity``, ``integrate_root``).
     """
 
     mean: np.ndarray  # [128] float64
     std: np.ndarray  # [128] float64, floored
     constant: np.ndarray  # [128] bool
     std_floor: float = DEFAULT_STD_FLOOR
-    root_velocity_std: np.ndarray | None = None  # [4] float64
+    root_velocity_std: np.ndarray | None = None  # [4] float64: world x, y, z, yaw steps
+    local_velocity_std: np.ndarray | None = None  # [4] float64: forward, up, left, yaw steps
 
     @classmethod
     def fit(cls, windows: np.ndarray, std_floor: float = DEFAULT_STD_FLOOR) -> Normalizer:
@@ -90,10 +132,10 @@ class Normalizer:
         frames = windows[..., :N_MOTION].reshape(-1, N_MOTION).astype(np.float64)
         constant = frames.max(axis=0) == frames.min(axis=0)
         std = np.maximum(frames.std(axis=0), std_floor)
-        steps = np.diff(windows[..., N_ROTATION:N_MOTION].astype(np.float64), axis=1)
-        steps[..., 3] = _wrap_angle(steps[..., 3])
-        step_std = np.maximum(steps.reshape(-1, 4).std(axis=0), 1e-6)
-        return cls(frames.mean(axis=0), std, constant, float(std_floor), step_std)
+        root = torch.from_numpy(np.ascontiguousarray(windows[..., N_ROTATION:N_MOTION].transpose(0, 2, 1), np.float64))
+        spreads = [np.maximum(root_steps(root, frame).numpy().transpose(0, 2, 1).reshape(-1, 4).std(axis=0), 1e-6)
+                   for frame in ROOT_FRAMES]
+        return cls(frames.mean(axis=0), std, constant, float(std_floor), *spreads)
 
     def __repr__(self) -> str:
         return (f"Normalizer({len(self.active)} active rotation channels, "
@@ -147,41 +189,49 @@ class Normalizer:
         return tuple(torch.as_tensor(a[N_ROTATION:, None], dtype=like.dtype, device=like.device)
                      for a in (self.mean, self.std))
 
-    def _root_raw(self, root: torch.Tensor) -> torch.Tensor:
+    def root_raw(self, root: torch.Tensor) -> torch.Tensor:
+        """Normalised root ``[B, 4, T]`` -> raw x, y, z, yaw."""
         mean, std = self._root_stats(root)
         return root * std + mean
 
-    def _step_std(self, like: torch.Tensor) -> torch.Tensor:
-        if self.root_velocity_std is None:
-            raise DataError("this Normalizer has no root_velocity_std; refit it with Normalizer.fit")
-        return torch.as_tensor(self.root_velocity_std, dtype=like.dtype, device=like.device)[:, None]
+    def root_normalized(self, raw: torch.Tensor) -> torch.Tensor:
+        """Raw root x, y, z, yaw ``[B, 4, T]`` -> z-scores (the inverse of ``root_raw``)."""
+        mean, std = self._root_stats(raw)
+        return (raw - mean) / std
 
-    def root_velocity(self, root: torch.Tensor) -> torch.Tensor:
-        """Normalised root ``[B, 4, T]`` -> its per-frame steps ``[B, 4, T - 1]`` in units of
-        ``root_velocity_std`` (the yaw step wrapped to (-pi, pi]). Torch, differentiable."""
-        steps = self._root_raw(root).diff(dim=-1)
-        steps = torch.cat([steps[:, :3], _wrap_angle(steps[:, 3:])], dim=1)
-        return steps / self._step_std(steps)
+    def _step_std(self, like: torch.Tensor, frame: str) -> torch.Tensor:
+        key = "root_velocity_std" if frame == "world" else "local_velocity_std"
+        if getattr(self, key) is None:
+            raise DataError(f"this Normalizer has no {key} ({frame} root steps); refit it with Normalizer.fit")
+        spread = getattr(self, key)
+        return torch.as_tensor(spread, dtype=like.dtype, device=like.device)[:, None]
 
-    def integrate_root(self, root: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
+    def root_velocity(self, root: torch.Tensor, frame: str = "world") -> torch.Tensor:
+        """Normalised root ``[B, 4, T]`` -> its per-frame steps ``[B, 4, T - 1]`` in ``frame``
+        (``root_steps``), in units of their training spread. Torch, differentiable."""
+        steps = root_steps(self.root_raw(root), frame)
+        return steps / self._step_std(steps, frame)
+
+    def integrate_root(self, root: torch.Tensor, velocity: torch.Tensor, frame: str = "world") -> torch.Tensor:
         """A smooth normalised root ``[B, 4, T]``: the path of ``velocity`` (``[B, 4, T - 1]``
-        steps, as ``root_velocity`` gives) placed at the mean position of ``root`` ``[B, 4, T]``.
+        steps in ``frame``, as ``root_velocity`` gives) placed where ``root [B, 4, T]`` says.
 
         Absolute position and facing cannot be seen in the rotations, so a head that regresses
         them frame by frame adds independent per-frame errors, and real root motion is smooth to
-        a few thousandths of its spread. The path carries the motion; ``root`` only its place.
-        The yaw is placed by its circular mean and wrapped to (-pi, pi].
+        a few thousandths of its spread. The steps carry the motion; ``root`` only its place:
+        the facing is turned to the circular mean of ``root``'s yaw minus the path's, then the
+        position is shifted to the mean of ``root``'s. Taught in notebooks/03, section 3.
         """
-        raw = self._root_raw(root)
-        steps = velocity * self._step_std(velocity)
-        path = torch.cat([torch.zeros_like(steps[..., :1]), steps.cumsum(dim=-1)], dim=-1)
-        offset = (raw - path).mean(dim=-1, keepdim=True)
-        yaw = raw[:, 3:] - path[:, 3:]
-        offset_yaw = torch.atan2(yaw.sin().mean(-1, keepdim=True), yaw.cos().mean(-1, keepdim=True))
-        placed = path + torch.cat([offset[:, :3], offset_yaw], dim=1)
-        placed = torch.cat([placed[:, :3], _wrap_angle(placed[:, 3:])], dim=1)
-        mean, std = self._root_stats(root)
-        return (placed - mean) / std
+        raw = self.root_raw(root)
+        steps = velocity * self._step_std(velocity, frame)
+        turned = torch.cat([torch.zeros_like(steps[:, 3:, :1]), steps[:, 3:].cumsum(dim=-1)], dim=-1)
+        yaw_offset = raw[:, 3:] - turned
+        yaw = turned + torch.atan2(yaw_offset.sin().mean(-1, keepdim=True), yaw_offset.cos().mean(-1, keepdim=True))
+        if frame == "local":
+            steps = torch.cat([_to_world(steps[:, :3], yaw[..., :-1]), steps[:, 3:]], dim=1)
+        path = torch.cat([torch.zeros_like(steps[:, :3, :1]), steps[:, :3].cumsum(dim=-1)], dim=-1)
+        path = path + (raw[:, :3] - path).mean(dim=-1, keepdim=True)
+        return self.root_normalized(torch.cat([path, _wrap_angle(yaw)], dim=1))
 
     def to_dict(self) -> dict[str, np.ndarray]:
         """Plain arrays, as stored in checkpoints and the prepared ``.npz``."""
@@ -191,17 +241,19 @@ class Normalizer:
             "constant": self.constant,
             "std_floor": np.asarray(self.std_floor),
         }
-        if self.root_velocity_std is not None:
-            values["root_velocity_std"] = self.root_velocity_std
+        for key in ("root_velocity_std", "local_velocity_std"):
+            if getattr(self, key) is not None:
+                values[key] = getattr(self, key)
         return values
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> Normalizer:
-        step_std = values.get("root_velocity_std")
+        spreads = {key: None if values.get(key) is None else np.asarray(values[key], np.float64)
+                   for key in ("root_velocity_std", "local_velocity_std")}
         return cls(
             mean=np.asarray(values["mean"], np.float64),
             std=np.asarray(values["std"], np.float64),
             constant=np.asarray(values["constant"], bool),
             std_floor=float(np.asarray(values["std_floor"])),
-            root_velocity_std=None if step_std is None else np.asarray(step_std, np.float64),
+            **spreads,
         )

@@ -254,12 +254,16 @@ def animate_grid(
     root_path: bool = True,
     follow: bool | None = None,
     linewidth: float = 1.5,
+    row_labels: Sequence[str] | None = None,
+    column_labels: Sequence[str] | None = None,
 ) -> FuncAnimation:
     """Animate several clips side by side (e.g. the 8 styles of one content), ``ncols`` per row.
 
     Every ``stride``-th frame is drawn; clips shorter than the longest hold their last pose.
     ``follow`` moves the camera with the character (default: when its path is wide).
-    The figure is closed, so a notebook shows only the player (``to_jshtml``).
+    ``row_labels`` / ``column_labels`` name each row and column once (e.g. styles down the side,
+    contents along the top) instead of a title per panel. The figure is closed, so a notebook
+    shows only the player (``to_jshtml``).
     """
     if len(clips) == 0:
         raise SmlibError("animate_grid needs at least one clip")
@@ -267,12 +271,23 @@ def animate_grid(
         raise SmlibError(f"got {len(titles)} titles for {len(clips)} clips")
     ncols = max(1, min(ncols, len(clips)))
     nrows = -(-len(clips) // ncols)
+    for name, labels, count in (("row_labels", row_labels, nrows), ("column_labels", column_labels, ncols)):
+        if labels is not None and len(labels) != count:
+            raise SmlibError(f"got {len(labels)} {name} for a grid of {nrows} rows and {ncols} columns")
     fig = plt.figure(figsize=(size * ncols, size * nrows), dpi=dpi)
     panels = []
     for i, clip in enumerate(clips):
         ax = fig.add_subplot(nrows, ncols, i + 1, projection="3d")
         panels.append(_Panel(ax, clip, None if titles is None else titles[i], floor, root_path, follow, linewidth))
-    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.95 if titles else 1, wspace=0, hspace=0.05)
+    labelled = row_labels is not None or column_labels is not None
+    left = 0.06 if row_labels is not None else 0
+    top = 0.95 if titles or column_labels is not None else 1
+    fig.subplots_adjust(left=left, right=1, bottom=0, top=top, wspace=0, hspace=0.05)
+    if labelled:
+        for col, label in enumerate(column_labels or []):
+            fig.text(left + (col + 0.5) * (1 - left) / ncols, 0.985, label, ha="center", va="top", fontsize=10)
+        for row, label in enumerate(row_labels or []):
+            fig.text(0.005, top - (row + 0.5) * top / nrows, label, ha="left", va="center", rotation=90, fontsize=10)
     frames = range(0, max(len(p) for p in panels), max(1, stride))
 
     def update(frame: int) -> list:

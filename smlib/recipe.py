@@ -31,7 +31,7 @@ BASELINES = tuple(BASELINE_NETWORKS)
 #: Every variant by name: ``full``, the four ablations of Table 3 and the two baselines.
 VARIANT_NAMES = tuple(losses.ABLATIONS)
 TIMESTEP_SAMPLING = ("uniform", "antithetic")
-PHYSICAL_WEIGHTINGS = ("alpha_bar", "none")
+PHYSICAL_WEIGHTINGS = ("alpha_bar", "snr", "none")
 #: Settings that may change when a run is resumed; everything else must match the checkpoint.
 RESUMABLE_KEYS = ("max_steps", "checkpoint_every", "log_every", "device", "compile")
 
@@ -59,7 +59,7 @@ class TrainConfig:
     p_drop_style: float = 0.1  # classifier-free guidance: each label is nulled with this chance
     p_drop_content: float = 0.1
     clip_x0: float = 5.0  # the discriminator sees real and estimated x0 clamped to +-5 z-scores (B14)
-    physical_weighting: str = "alpha_bar"  # "alpha_bar" | "none": see train.loss_terms
+    physical_weighting: str = "alpha_bar"  # "alpha_bar" | "snr" | "none": see train.loss_terms
     grad_clip: float = 0.0  # max gradient norm; 0 = off (the paper clips nothing)
     max_steps: int = 1000  # optimiser steps
     checkpoint_every: int = 500

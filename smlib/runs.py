@@ -41,7 +41,7 @@ CHECKPOINT_FORMAT = 3
 CHECKPOINT_NAME = "checkpoint.pt"
 #: What ``load_run`` needs; a full checkpoint adds model, disc, opt, disc_opt, rng, ... for resuming.
 SAMPLING_KEYS = ("ema", "step", "config", "normalizer", "data_hash", "data_split", "quaternion_signs",
-                 "format_version")
+                 "label_counts", "format_version")
 
 
 def pretrained_dir() -> Path:
@@ -154,6 +154,20 @@ class Run:
     path: Path
     quaternion_signs: str = "continuous"
     data_split: str = ""  # PreparedData.split_name of the data it was trained on
+    label_counts: np.ndarray | None = None  # [n_styles, n_contents] training windows per label pair
+
+    def unseen_pairs(self, styles: Any, contents: Any) -> list[tuple[int, int]]:
+        """The (style, content) pairs among ``zip(styles, contents)`` with no training window."""
+        if self.label_counts is None:
+            return []
+        pairs = sorted({(int(s), int(c)) for s, c in zip(np.atleast_1d(styles), np.atleast_1d(contents))})
+        return [(s, c) for s, c in pairs if self.label_counts[s, c] == 0]
+
+    def trained_contents(self) -> list[int]:
+        """The content labels with at least one training window (all of them when unknown)."""
+        if self.label_counts is None:
+            return list(range(self.config.model.n_contents))
+        return [int(c) for c in np.flatnonzero(self.label_counts.sum(axis=0) > 0)]
 
     @property
     def multitask(self) -> bool:
@@ -199,7 +213,7 @@ class Run:
         elif root is None:
             raise SmlibError("a multi-task model's root comes from its root head: pass root=")
         elif root_velocity is not None:
-            root = self.normalizer.integrate_root(root, root_velocity)
+            root = self.normalizer.integrate_root(root, root_velocity, self.config.model.root_frame)
         return self.normalizer.merge(rot, root, contacts)
 
     def decode(self, result: SampleResult, root: torch.Tensor | None = None) -> np.ndarray:
@@ -238,7 +252,8 @@ def load_run(path: str | os.PathLike | None = None, device: str | torch.device =
     model = model.to(device).eval().requires_grad_(False)
     return Run(model=model, diffusion=diffusion, normalizer=normalizer, config=cfg, step=int(state["step"]),
                history=read_history(ckpt_path.parent / "history.csv"), data_hash=str(state["data_hash"]),
-               path=ckpt_path, quaternion_signs=str(state["quaternion_signs"]), data_split=str(state["data_split"]))
+               path=ckpt_path, quaternion_signs=str(state["quaternion_signs"]), data_split=str(state["data_split"]),
+               label_counts=state["label_counts"].numpy())
 
 
 def export_for_sampling(run_dir: str | os.PathLike, dst: str | os.PathLike) -> Path:

@@ -19,6 +19,7 @@ features with unit quaternions and 0/1 contacts.
 from __future__ import annotations
 
 import argparse
+import sys
 import warnings
 from pathlib import Path
 from typing import Any, Sequence
@@ -26,17 +27,14 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from smlib.bvh import Motion, read_bvh
 from smlib.config import budget
 from smlib.diffusion import DEFAULT_CLIP_X0, ClassifierFreeGuidance, SampleResult
 from smlib.errors import DataError, SmlibError
-from smlib.features import motion_to_features
-from smlib.layout import N_FEATURES
+from smlib.files import atomic_write
+from smlib.editing import METHODS, check_length, load_clip, transfer  # noqa: F401  (transfer lived here)
 from smlib.runs import Run, load_run, pretrained_checkpoint
-from smlib.xia import CONTENTS, STYLES, parse_clip_name
+from smlib.xia import CONTENTS, STYLES, Labels, grid_labels, parse_clip_name, parse_labels  # noqa: F401
 
-Labels = str | int | Sequence[str | int]
-METHODS = ("sdedit", "inversion")
 SAMPLERS = ("ddim", "ddpm")
 
 
@@ -49,42 +47,6 @@ def load_generator(path: str | Path | None = None, device: str | torch.device = 
     """Deprecated name of ``smlib.runs.load_run`` (which also defaults to the pretrained model)."""
     warnings.warn("smlib.sampling.load_generator is now smlib.runs.load_run", DeprecationWarning, stacklevel=2)
     return load_run(path, device)
-
-
-# ----------------------------------------------------------------------------------- labels
-def parse_labels(values: Labels, names: Sequence[str], kind: str) -> list[int]:
-    """Label ids from ``"all"``, a name, ``"a,b"``, an int or a list of those; lists the valid names if unknown."""
-    if isinstance(values, (str, int, np.integer)):
-        values = [values]
-    ids: list[int] = []
-    for value in values:
-        if isinstance(value, str):
-            for part in (p.strip() for p in value.split(",") if p.strip()):
-                if part == "all":
-                    ids.extend(range(len(names)))
-                elif part in names:
-                    ids.append(names.index(part))
-                elif part.isdigit() and int(part) < len(names):
-                    ids.append(int(part))
-                else:
-                    raise DataError(f"unknown {kind} {part!r}; valid {kind}s: {', '.join(names)} (or 'all')")
-        elif 0 <= int(value) < len(names):
-            ids.append(int(value))
-        else:
-            raise DataError(f"{kind} label {value} out of range; valid: 0..{len(names) - 1} ({', '.join(names)})")
-    if not ids:
-        raise DataError(f"no {kind} given; valid {kind}s: {', '.join(names)} (or 'all')")
-    return ids
-
-
-def grid_labels(styles: Labels, contents: Labels, n: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Style and content ids ``[N]`` of ``generate``'s output: style-major, then content, then ``n`` repeats."""
-    style_ids = parse_labels(styles, STYLES, "style")
-    content_ids = parse_labels(contents, CONTENTS, "content")
-    if n < 1:
-        raise SmlibError(f"n must be a positive number of clips per label pair, got {n}")
-    pairs = [(s, c) for s in style_ids for c in content_ids for _ in range(n)]
-    return np.array([p[0] for p in pairs], np.int64), np.array([p[1] for p in pairs], np.int64)
 
 
 # ----------------------------------------------------------------------------------- decoding
@@ -125,6 +87,7 @@ def generate(
     length: int | None = None,
     noise: torch.Tensor | None = None,
     model: torch.nn.Module | None = None,
+    progress: bool = False,
 ) -> np.ndarray:
     """``n`` clips per (style, content) pair as raw features ``[N, T, 132]``, one batched sampler call.
 
@@ -138,10 +101,14 @@ def generate(
         length: frames ``T`` (default the training window, 32).
         noise: the starting noise ``[N, D, T]`` instead of drawing it (e.g. one noise, many labels).
         model: a stand-in for ``run.model`` with the same call signature (e.g. a ``StyleMixture``).
+        progress: show a progress bar over the sampling steps.
+
+    Taught in notebooks/06, section 1.
     """
     style_ids, content_ids = grid_labels(styles, contents, n)
     device = run.device
     T = int(length or run.config.model.window)
+    check_length(run, T)
     shape = (len(style_ids), run.n_diffused, T)
     if noise is None:  # drawn on the CPU, so a seed gives the same clips on any device
         noise = torch.randn(shape, generator=torch.Generator().manual_seed(int(seed)))
@@ -151,7 +118,7 @@ def generate(
     cond = dict(style=torch.as_tensor(style_ids, device=device), content=torch.as_tensor(content_ids, device=device))
     guided = _guided(run, guidance, content_guidance, model)
     result = _run_sampler(run, guided, sampler, sampling_steps, x_T=noise.to(device), generator=step_noise,
-                          clip_x0=clip_x0, **cond)
+                          clip_x0=clip_x0, progress=progress, **cond)
     return decode(run, result)
 
 
@@ -211,26 +178,6 @@ def slerp(a: torch.Tensor, b: torch.Tensor, weight: float) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------------- transfer
-def _as_clip(clip: Any) -> tuple[np.ndarray, int | None, int | None]:
-    """Raw features ``[T, 132]`` of a BVH path, a Motion or a feature array, with its labels if the name tells them."""
-    style = content = None
-    if isinstance(clip, (str, Path)):
-        path = Path(clip)
-        try:
-            name = parse_clip_name(path)
-            style, content = name.style_label, name.content_label
-        except DataError:
-            pass
-        clip = read_bvh(path)
-    if isinstance(clip, Motion):
-        step = max(1, round((1 / 30) / clip.frame_time))
-        return motion_to_features(clip, downsample=step), style, content
-    features = clip.detach().cpu().numpy() if isinstance(clip, torch.Tensor) else np.asarray(clip, np.float64)
-    if features.ndim != 2 or features.shape[1] != N_FEATURES:
-        raise SmlibError(f"transfer takes a BVH path, a Motion or features [T, 132]; got shape {features.shape}")
-    return features, style, content
-
-
 def encode(run: Run, features: np.ndarray) -> torch.Tensor:
     """Normalised diffused channels ``[1, D, T]`` of raw features ``[T, 132]``: ``run.encode(features)[0]``."""
     return run.encode(features)[0]
@@ -239,7 +186,7 @@ def encode(run: Run, features: np.ndarray) -> torch.Tensor:
 def invert(run: Run, clip: Any, sampling_steps: int = 50, *, style: str | int | None = None,
            content: str | int | None = None) -> torch.Tensor:
     """The DDIM latent ``x_T [1, D, T]`` of a real clip under its own labels (``ddim_sample(x_T=...)`` rebuilds it)."""
-    features, named_style, named_content = _as_clip(clip)
+    features, named_style, named_content = load_clip(clip)
     style_id = named_style if style is None else parse_labels(style, STYLES, "style")[0]
     content_id = named_content if content is None else parse_labels(content, CONTENTS, "content")[0]
     if style_id is None or content_id is None:
@@ -250,152 +197,166 @@ def invert(run: Run, clip: Any, sampling_steps: int = 50, *, style: str | int | 
                                      content=torch.tensor([content_id], device=device))
 
 
-def transfer(
-    run: Run,
-    clip: Any,
-    style: Labels,
-    t0: float = 0.5,
-    *,
-    method: str = "sdedit",
-    content: str | int | None = None,
-    source_style: str | int | None = None,
-    source_content: str | int | None = None,
-    sampling_steps: int = 50,
-    guidance: float = 0.0,
-    seed: int = 0,
-    clip_x0: Any = DEFAULT_CLIP_X0,
-) -> np.ndarray:
-    """Re-style one real clip into every style in ``style``: raw features ``[len(style), T, 132]``.
-
-    Only the rotations are diffused; the root trajectory and the contacts of the result come from
-    the model's heads, so a style may also change the speed and path of the clip.
-
-    Args:
-        clip: a BVH path (120 fps Xia files are downsampled to 30 fps), a ``Motion`` or features ``[T, 132]``.
-        style: the target style(s): names, ids or ``"all"``.
-        t0: how far to go into the chain, a fraction in [0, 1] (0 keeps the clip, 1 starts from
-            pure noise for SDEdit / from the full inversion).
-        method: ``"sdedit"`` (noise the clip to ``t0`` with fresh noise, then DDIM-denoise under
-            the new labels) or ``"inversion"`` (deterministic DDIM inversion under the clip's own
-            labels up to ``t0``, then regenerate under the new ones).
-        content: the content label to generate (default: the clip's own, from its file name or
-            ``source_content``).
-        source_style, source_content: the clip's labels when its name does not tell them
-            (inversion needs the style; both need a content).
-    """
-    if method not in METHODS:
-        raise SmlibError(f"unknown transfer method {method!r}; choose from {', '.join(METHODS)}")
-    features, named_style, named_content = _as_clip(clip)
-    if source_style is not None:
-        (named_style,) = parse_labels(source_style, STYLES, "style")
-    if source_content is not None:
-        (named_content,) = parse_labels(source_content, CONTENTS, "content")
-    target_content = named_content if content is None else parse_labels(content, CONTENTS, "content")[0]
-    if target_content is None:
-        raise SmlibError("the clip's content is unknown: pass content= (or source_content=), e.g. 'walk'")
-    if method == "inversion" and named_style is None:
-        raise SmlibError("inversion needs the clip's own style: pass source_style= (e.g. 'neutral')")
-    style_ids = parse_labels(style, STYLES, "style")
-    device = run.device
-    B = len(style_ids)
-    x0 = encode(run, features).expand(B, -1, -1).contiguous()
-    cond = dict(style=torch.as_tensor(style_ids, device=device),
-                content=torch.full((B,), target_content, dtype=torch.long, device=device))
-    source = None
-    if method == "inversion":
-        source = dict(style=torch.full((B,), named_style, dtype=torch.long, device=device),
-                      content=torch.full((B,), named_content if named_content is not None else target_content,
-                                         dtype=torch.long, device=device))
-    generator = torch.Generator().manual_seed(int(seed))
-    noise = torch.randn(x0.shape, generator=generator).to(device)
-    model = _guided(run, guidance, 0.0)
-    result = run.diffusion.style_transfer(model, x0, t0, sampler="ddim", sampling_steps=sampling_steps, source=source,
-                                          noise=noise, clip_x0=clip_x0, **cond)
-    return decode(run, result)
-
-
 # --------------------------------------------------------------------------------------- CLI
 def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", help="run folder or checkpoint.pt (default: the pretrained model)")
-    parser.add_argument("--style", default="all", help="style name(s), comma-separated, or 'all' "
-                        f"({', '.join(STYLES)})")
-    parser.add_argument("--content", default=None, help="content name(s), comma-separated, or 'all' "
-                        f"({', '.join(CONTENTS)}; default walk, or a transferred clip's own)")
-    parser.add_argument("--n", type=int, default=1, help="clips per (style, content) pair")
-    parser.add_argument("--sampler", choices=SAMPLERS, default="ddim",
-                        help="ddim: --sampling-steps network calls, deterministic; ddpm: every timestep")
-    parser.add_argument("--sampling-steps", type=int, default=None,
-                        help="DDIM steps (default 50; 10 in fast mode); DDPM refuses it")
-    parser.add_argument("--guidance", type=float, default=0.0, help="classifier-free guidance scale for the style")
-    parser.add_argument("--length", type=int, default=None, help="frames per clip (default: the training window)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the starting noise (same seed, same clips)")
-    parser.add_argument("--out", required=True, help="output folder (samples.npz, BVH files, GIF)")
-    parser.add_argument("--bvh", action="store_true", help="also write one BVH file per clip")
-    parser.add_argument("--gif", action="store_true", help="also write samples.gif, all clips side by side")
-    parser.add_argument("--cleanup", action="store_true", help="remove foot skating before writing BVH/GIF")
-    parser.add_argument("--transfer-from", metavar="CLIP.bvh", help="re-style this clip instead of generating")
-    parser.add_argument("--t0", type=float, default=0.5, help="transfer noise level in [0, 1]")
-    parser.add_argument("--method", choices=METHODS, default="sdedit", help="transfer method")
-    parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    what = parser.add_argument_group("what to make (default: generate --n clips per style and content)")
+    what.add_argument("--style", default="all", help=f"style name(s), comma-separated, or 'all' ({', '.join(STYLES)})")
+    what.add_argument("--content", default=None,
+                      help=f"content name(s), comma-separated, or 'all' (the trained ones of {', '.join(CONTENTS)}); "
+                           "default walk, or an edited clip's own")
+    what.add_argument("--n", type=int, default=1, help="clips per (style, content) pair")
+    what.add_argument("--length", type=int, default=None, help="frames per generated clip (default: the training "
+                                                               "window, 32 frames = 1.07 s)")
+    what.add_argument("--chain", action="store_true", help="make --length frames by chaining 64-frame windows "
+                                                           "(outpainting), for clips of 10 s and more")
+    what.add_argument("--transfer-from", "--clip", dest="clip", metavar="CLIP.bvh",
+                      help="the clip to edit: re-style it (default) or, with --keep-start/--keep-end, fill between")
+    what.add_argument("--t0", type=float, default=0.5, help="transfer: noise level in [0, 1] (0 keeps the pose)")
+    what.add_argument("--method", choices=METHODS, default="sdedit", help="transfer: SDEdit or DDIM inversion")
+    what.add_argument("--free-root", action="store_true", help="transfer: let the model re-time and re-path the "
+                                                               "clip instead of keeping the source's path and facing")
+    what.add_argument("--keep-contacts", action="store_true", help="transfer: give the result the source's foot "
+                                                                   "contacts (--cleanup then pins them)")
+    what.add_argument("--root-guidance", type=float, default=None,
+                      help="RootGuidance scale towards the kept or given path (default: 1 with --trajectory, else 0)")
+    what.add_argument("--trajectory", metavar="PATH", help="walk this path: a BVH (its root), or a .npy/.csv of x, z "
+                                                         "(and optionally yaw) per frame")
+    what.add_argument("--keep-start", type=int, default=0, help="in-betweening: frames kept at the clip's start")
+    what.add_argument("--keep-end", type=int, default=0, help="in-betweening: frames kept at the clip's end")
+    how = parser.add_argument_group("how")
+    how.add_argument("--checkpoint", help="run folder or checkpoint.pt (default: the pretrained model)")
+    how.add_argument("--sampler", choices=SAMPLERS, default="ddim",
+                     help="ddim: --sampling-steps network calls, deterministic; ddpm: every timestep (generation)")
+    how.add_argument("--sampling-steps", type=int, default=None,
+                     help="DDIM steps (default 50; 10 in fast mode); DDPM refuses it")
+    how.add_argument("--guidance", type=float, default=0.0, help="classifier-free guidance scale for the style")
+    how.add_argument("--resample", type=int, default=0, help="in-betweening and --chain: RePaint resamplings per step")
+    how.add_argument("--seed", type=int, default=0, help="seed of the starting noise (same seed, same clips)")
+    how.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    how.add_argument("--quiet", action="store_true", help="no progress bar")
+    out = parser.add_argument_group("output")
+    out.add_argument("--out", required=True, help="output folder (samples.npz, BVH files, GIF, MP4)")
+    out.add_argument("--bvh", action="store_true", help="also write one BVH file per clip")
+    out.add_argument("--units", choices=["native", "m", "cm"], default="native",
+                     help="BVH length unit: native (CMU, 1/0.45 inch), m or cm (Blender reads 1 unit as 1 m)")
+    out.add_argument("--gif", action="store_true", help="also write samples.gif, styles as rows, contents as columns")
+    out.add_argument("--mp4", action="store_true", help="also write samples.mp4 (H.264), laid out like the GIF")
+    out.add_argument("--cleanup", action="store_true", help="remove foot skating before writing BVH/GIF/MP4")
 
 
-def _write_outputs(out: Path, features: np.ndarray, names: list[str], args: argparse.Namespace) -> list[Path]:
+def _write_outputs(out: Path, features: np.ndarray, names: list[str], args: argparse.Namespace,
+                   rows: list[str] | None, columns: list[str] | None) -> list[Path]:
     from smlib import postprocess
 
     written = []
     clips: list[Any] = list(features)
-    if args.cleanup and (args.bvh or args.gif):
+    if args.cleanup and (args.bvh or args.gif or args.mp4):
         clips = [postprocess.remove_foot_skating(f) for f in features]
     if args.bvh:
         for name, clip in zip(names, clips):
-            written.append(postprocess.export_bvh(clip, out / f"{name}.bvh"))
-    if args.gif:
+            written.append(postprocess.export_bvh(clip, out / f"{name}.bvh", units=args.units))
+    if args.gif or args.mp4:
         from smlib import plotting
 
-        anim = plotting.animate_grid(clips, names, ncols=min(len(clips), 8), size=1.6, dpi=60)
-        written.append(plotting.save_gif(anim, out / "samples.gif"))
+        ncols = len(columns) if columns else min(len(clips), 8)
+        titles = None if rows and columns and len(rows) * len(columns) == len(clips) else names
+        grid = {"row_labels": rows, "column_labels": columns} if titles is None else {}
+        anim = plotting.animate_grid(clips, titles, ncols=ncols, size=1.6, dpi=60, **grid)
+        if args.gif:
+            written.append(plotting.save_gif(anim, out / "samples.gif"))
+        if args.mp4:
+            written.append(plotting.save_mp4(anim, out / "samples.mp4"))
     return written
 
 
+def _warn_unseen(run: Run, style_ids: np.ndarray, content_ids: np.ndarray) -> None:
+    unseen = run.unseen_pairs(style_ids, content_ids)
+    if unseen:
+        pairs = ", ".join(f"{STYLES[s]} {CONTENTS[c]}" for s, c in unseen)
+        print(f"warning: the model saw no training window of {pairs}; those clips are extrapolations",
+              file=sys.stderr)
+
+
 def cli_main(args: argparse.Namespace) -> int:
+    from smlib import editing
+
     if args.sampler == "ddpm" and args.sampling_steps is not None:
         raise SmlibError("--sampling-steps applies to DDIM; DDPM walks every timestep of the chain "
                          "(leave --sampling-steps out, or use --sampler ddim)")
-    if args.transfer_from and not Path(args.transfer_from).is_file():
-        raise DataError(f"{args.transfer_from}: no such file (--transfer-from takes a BVH file)")
+    if args.clip and not Path(args.clip).is_file():
+        raise DataError(f"{args.clip}: no such file (--transfer-from takes a BVH file)")
+    if (args.keep_start or args.keep_end) and not args.clip:
+        raise SmlibError("--keep-start/--keep-end fill between the frames of a clip: give it with --transfer-from")
+    if args.n < 1:
+        raise SmlibError(f"--n {args.n}: expected at least 1 clip per label pair")
     run = load_run(args.checkpoint, args.device)
     steps = args.sampling_steps if args.sampling_steps is not None else budget(50, 10)
-    if args.transfer_from:
-        style_ids = np.asarray(parse_labels(args.style, STYLES, "style"), np.int64)
-        content = args.content if args.content is not None else _named_content(args.transfer_from)
+    progress = not args.quiet
+    rows = columns = None
+    if args.clip:
+        source, named_style, named_content = editing.load_clip(args.clip)
+        content = args.content if args.content is not None else (CONTENTS[named_content] if named_content is not None
+                                                                  else None)
         if content is None:
-            raise DataError(f"{args.transfer_from}: the file name does not tell the content; pass --content "
+            raise DataError(f"{args.clip}: the file name does not tell the content; pass --content "
                             f"({', '.join(CONTENTS)})")
         (content_id,) = parse_labels(content, CONTENTS, "content")
-        features = transfer(run, args.transfer_from, style_ids, args.t0, method=args.method, content=content_id,
-                            sampling_steps=steps, guidance=args.guidance, seed=args.seed)
+        stem = Path(args.clip).stem
+        if args.keep_start or args.keep_end:
+            style = args.style if args.style != "all" else (STYLES[named_style] if named_style is not None else "neutral")
+            (style_id,) = parse_labels(style, STYLES, "style")
+            features = editing.inbetween(run, args.clip, args.keep_start, args.keep_end, style_id, content_id,
+                                         n=args.n, sampling_steps=steps, resample=args.resample,
+                                         guidance=args.guidance, seed=args.seed)
+            style_ids = np.full(args.n, style_id, np.int64)
+            names = [f"{stem}_inbetween_{STYLES[style_id]}_{i:02d}" for i in range(args.n)]
+        else:
+            style_ids = np.asarray(parse_labels(args.style, STYLES, "style"), np.int64)
+            features = editing.transfer(run, args.clip, style_ids, args.t0, method=args.method, content=content_id,
+                                        sampling_steps=steps, guidance=args.guidance, keep_root=not args.free_root,
+                                        root_guidance=args.root_guidance or 0.0, keep_contacts=args.keep_contacts,
+                                        seed=args.seed)
+            names = [f"{stem}_to_{STYLES[s]}" for s in style_ids]
+            columns = [STYLES[s] for s in style_ids]
         content_ids = np.full(len(style_ids), content_id, np.int64)
-        names = [f"{Path(args.transfer_from).stem}_to_{STYLES[s]}" for s in style_ids]
+    elif args.trajectory:
+        style = args.style if args.style != "all" else "neutral"
+        (style_id,) = parse_labels(style, STYLES, "style")
+        (content_id,) = parse_labels(args.content or "walk", CONTENTS, "content")
+        guidance = 1.0 if args.root_guidance is None else args.root_guidance
+        features = editing.follow_path(run, args.trajectory, style_id, content_id, n=args.n, sampling_steps=steps,
+                                       root_guidance=guidance, guidance=args.guidance, seed=args.seed)
+        style_ids, content_ids = np.full(args.n, style_id, np.int64), np.full(args.n, content_id, np.int64)
+        names = [f"{STYLES[style_id]}_{CONTENTS[content_id]}_path_{i:02d}" for i in range(args.n)]
     else:
         contents = args.content if args.content is not None else "walk"
+        if contents == "all":
+            contents = run.trained_contents()
         style_ids, content_ids = grid_labels(args.style, contents, args.n)
-        features = generate(run, args.style, contents, args.n, sampler=args.sampler, sampling_steps=steps,
-                            guidance=args.guidance, seed=args.seed, length=args.length)
+        if args.chain:
+            if args.length is None:
+                raise SmlibError("--chain makes long clips: give their --length in frames (e.g. 300 for 10 s)")
+            chained = [editing.generate_long(run, int(s), int(c), args.length, sampling_steps=steps, seed=args.seed + i,
+                                             resample=args.resample).features[0]
+                       for i, (s, c) in enumerate(zip(style_ids, content_ids))]
+            features = np.stack(chained)
+        else:
+            features = generate(run, args.style, contents, args.n, sampler=args.sampler, sampling_steps=steps,
+                                guidance=args.guidance, seed=args.seed, length=args.length, progress=progress)
         repeat = np.arange(len(style_ids)) % args.n
         names = [f"{STYLES[s]}_{CONTENTS[c]}_{i:02d}" for s, c, i in zip(style_ids, content_ids, repeat)]
+        unique_styles = list(dict.fromkeys(style_ids.tolist()))
+        unique_contents = list(dict.fromkeys(content_ids.tolist()))
+        if args.n == 1:
+            rows, columns = [STYLES[s] for s in unique_styles], [CONTENTS[c] for c in unique_contents]
+    _warn_unseen(run, style_ids, content_ids)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    np.savez(out / "samples.npz", features=features.astype(np.float32), styles=style_ids, contents=content_ids,
-             names=np.asarray(names), seed=np.asarray(args.seed), steps=np.asarray(steps),
-             sampler=np.asarray("ddim" if args.transfer_from else args.sampler))
-    written = _write_outputs(out, features, names, args)
+    arrays = dict(features=features.astype(np.float32), styles=style_ids, contents=content_ids, names=np.asarray(names),
+                  seed=np.asarray(args.seed), sampling_steps=np.asarray(steps),
+                  sampler=np.asarray("ddim" if args.clip or args.trajectory else args.sampler))
+    atomic_write(out / "samples.npz", lambda handle: np.savez(handle, **arrays))
+    written = _write_outputs(out, features, names, args, rows, columns)
     print(f"wrote {len(features)} clips of {features.shape[1]} frames to {out / 'samples.npz'}"
           + (f" and {len(written)} more files" if written else ""))
     return 0
-
-
-def _named_content(path: str) -> str | None:
-    try:
-        return parse_clip_name(path).content
-    except DataError:
-        return None

@@ -54,11 +54,13 @@ from tqdm.auto import tqdm
 from smlib import losses
 from smlib.data import PreparedData, load_dataset
 from smlib.diffusion import Diffusion, drop_labels
+from smlib.features import joint_positions
 from smlib.errors import CheckpointError, DataError, SmlibError, TrainingError  # noqa: F401 (re-exported)
 from smlib.files import atomic_write_json, atomic_write_text
 from smlib.layout import n_diffused, to_diffused
 from smlib.models import Denoiser, Discriminator, ModelConfig
 from smlib.normalize import Normalizer
+from smlib.skeleton import FOOT_JOINTS
 from smlib.recipe import (  # noqa: F401  (re-exported: smlib.train was their home)
     BASELINES, PHYSICAL_WEIGHTINGS, PRESETS, RESUMABLE_KEYS, TIMESTEP_SAMPLING, TrainConfig, apply_switches,
     apply_variant, config_differences,
@@ -174,7 +176,7 @@ class _Parts:
 
 def _autocast(parts: _Parts) -> contextlib.AbstractContextManager:
     if parts.amp:
-        return torch.autocast(device_type="cuda", dtype=torch.bfloat16)
+        return torch.autocast(device_type=parts.device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
 
 
@@ -227,22 +229,36 @@ def loss_terms(parts: _Parts, batch: dict[str, torch.Tensor], generator: torch.G
     target = _target(parts.diffusion, core.prediction, x0, noise, t)
     terms = {"noise": losses.noise_loss(pred, target, weight=core.loss_weight(t))}
     if "root" in names:
-        steps = (out["root_velocity"], parts.normalizer.root_velocity(root)) if "root_velocity" in out else ()
+        steps = ((out["root_velocity"], parts.normalizer.root_velocity(root, core.cfg.root_frame))
+                 if "root_velocity" in out else ())
         terms["root"] = losses.root_loss(out["root"], root, *steps)
     if "foot" in names:
         terms["foot"] = losses.foot_contact_loss(out["contacts"], contacts, kind=cfg.losses.foot_kind)
     # Eqs. 9-10 on x0_hat (B1 fixed). Eq. 8 amplifies eps errors by 1/sqrt(alpha_bar_t) (~160
     # at t=999), so "alpha_bar" weights each clip by alpha_bar_t, i.e. uses sqrt(alpha_bar_t)
-    # x0_hat: Eqs. 9-10 at small t, O(1) at large t (decision D9); "none" is the literal formula.
+    # x0_hat: Eqs. 9-10 at small t, O(1) at large t (decision D9); "snr" weights by
+    # alpha_bar_t / (1 - alpha_bar_t), in step with a preconditioned model's noise term (its
+    # 1 / c_out^2), so the terms keep their weight relative to it at every t; "none" is the
+    # literal formula.
     if "velocity" in names or "acceleration" in names:
         physical, reference = x0_hat, (x0 if cfg.losses.physical_target == "data" else None)
-        if cfg.physical_weighting == "alpha_bar":
-            scale = parts.diffusion.gather("sqrt_alphas_cumprod", t, x0_hat)
+        if cfg.physical_weighting != "none":
+            a, b = parts.diffusion._ab(t, x0_hat)
+            scale = a if cfg.physical_weighting == "alpha_bar" else a / b
             physical, reference = scale * x0_hat, None if reference is None else scale * reference
         if "velocity" in names:
             terms["velocity"] = losses.velocity_loss(physical, reference)
         if "acceleration" in names:
             terms["acceleration"] = losses.acceleration_loss(physical, reference)
+    decoded_root = None
+    if multitask and ("foot_skate" in names or "adversarial" in names):
+        decoded_root = (parts.normalizer.integrate_root(out["root"], out["root_velocity"], core.cfg.root_frame)
+                        if "root_velocity" in out else out["root"])
+    if "foot_skate" in names:  # the estimate's legs against the clip's contacts (decision D10)
+        raw = parts.normalizer.merge(x0_hat, decoded_root)  # [B, T, 132], differentiable
+        feet = joint_positions(raw, n_joints=max(FOOT_JOINTS) + 1)[..., list(FOOT_JOINTS), :]
+        weight = parts.diffusion.gather("alphas_cumprod", t, x0_hat).reshape(-1)
+        terms["foot_skate"] = losses.foot_skate_loss(feet, contacts, weight)
     if "adversarial" not in names:
         return terms, {}
 
@@ -250,9 +266,7 @@ def loss_terms(parts: _Parts, batch: dict[str, torch.Tensor], generator: torch.G
     # true labels, real and generated in the same form (step 5 of the module docstring).
     clip = cfg.clip_x0
     if multitask:
-        fake_root = (parts.normalizer.integrate_root(out["root"], out["root_velocity"])
-                     if "root_velocity" in out else out["root"])
-        fake = (x0_hat.clamp(-clip, clip), fake_root, hard_contacts(out["contacts"]))
+        fake = (x0_hat.clamp(-clip, clip), decoded_root, hard_contacts(out["contacts"]))
         real = (x0.clamp(-clip, clip), root, contacts)
     else:  # a model without heads is judged on its diffused channels alone
         fake, real = (x0_hat.clamp(-clip, clip), None, None), (x0.clamp(-clip, clip), None, None)
@@ -386,6 +400,13 @@ def _prepare_out_dir(out_dir: Path, resume: bool, overwrite: bool) -> bool:
     return exists and resume
 
 
+def label_counts(data: PreparedData, model_cfg: ModelConfig) -> torch.Tensor:
+    """Training windows per (style, content) pair ``[n_styles, n_contents]``: which pairs the model saw."""
+    counts = np.zeros((model_cfg.n_styles, model_cfg.n_contents), np.int64)
+    np.add.at(counts, (data.train.styles, data.train.contents), 1)
+    return torch.from_numpy(counts)
+
+
 def _check_labels(tensors: dict[str, torch.Tensor], model_cfg: ModelConfig) -> None:
     """Validate every training label once, before the loop (the model does not check them)."""
     for key, limit in (("style", model_cfg.n_styles), ("content", model_cfg.n_contents)):
@@ -450,9 +471,9 @@ def _load_for_resume(out_dir: Path, cfg: TrainConfig, data: PreparedData) -> dic
 
 
 def _adam(parameters, lr: float, cfg: TrainConfig) -> torch.optim.Adam:
-    # foreach: one fused multi-tensor update instead of a Python loop over the parameters
-    # (decision D11); numerically the same algorithm, so resume stays bit-exact.
-    return torch.optim.Adam(parameters, lr=lr, betas=cfg.betas, eps=cfg.eps, foreach=True)
+    # fused: one kernel per parameter instead of a chain of small ops (decision D11); the
+    # same algorithm, deterministic, so resume stays bit-exact.
+    return torch.optim.Adam(parameters, lr=lr, betas=cfg.betas, eps=cfg.eps, fused=True)
 
 
 def _build(cfg: TrainConfig, normalizer: Normalizer, device: torch.device, world: int,
@@ -488,8 +509,7 @@ def _build(cfg: TrainConfig, normalizer: Normalizer, device: torch.device, world
             disc = nn.parallel.DistributedDataParallel(disc_core, device_ids=ids)
     if cfg.compile:
         model = torch.compile(model)
-    parts = _Parts(cfg, model, core, disc, disc_core, opt, disc_opt, ema, diffusion, normalizer, device,
-                   cfg.amp and device.type == "cuda")
+    parts = _Parts(cfg, model, core, disc, disc_core, opt, disc_opt, ema, diffusion, normalizer, device, cfg.amp)
     return parts, start
 
 
@@ -529,7 +549,7 @@ def _checkpoint_state(parts: _Parts, step: int, data: PreparedData, batches: Epo
                                          "world_size": world},
         "config": parts.cfg.to_dict(), "normalizer": to_storable(data.normalizer.to_dict()),
         "data_hash": data.data_hash, "data_split": data.split_name, "quaternion_signs": data.quaternion_signs,
-        "param_digests": digests,
+        "label_counts": label_counts(data, parts.cfg.model), "param_digests": digests,
     }
 
 

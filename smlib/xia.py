@@ -22,6 +22,8 @@ from collections import Counter
 from pathlib import Path
 from typing import NamedTuple, Sequence, TypeVar
 
+import numpy as np
+
 from smlib import config
 from smlib.download import REST_FILE, is_clip_file
 from smlib.errors import DataError
@@ -46,6 +48,9 @@ MOTION_NAMES = {
 #: File index (1..28) -> content class name, e.g. ``CONTENT_OF_INDEX[13] == "run"``.
 CONTENT_OF_INDEX = {index: name.split("_")[0] for index, name in MOTION_NAMES.items()}
 CONTENT_FULL_NAMES = MOTION_NAMES  # the name used before the split into modules
+
+#: Labels as callers give them: a name, an id, ``"all"``, ``"a,b"`` or a list of those.
+Labels = str | int | Sequence[str | int]
 
 #: The reference puts the first clips of each (style, content class) into its test split.
 TEST_QUOTA = {"walk": 3, "run": 1, "jump": 1, "kick": 1, "punch": 1, "trans": 0}
@@ -98,6 +103,41 @@ def content_index(name: str) -> int:
     """Deprecated name of ``content_label`` (it never was a file index)."""
     warnings.warn("smlib.data.content_index is now content_label", DeprecationWarning, stacklevel=2)
     return content_label(name)
+
+
+def parse_labels(values: Labels, names: Sequence[str], kind: str) -> list[int]:
+    """Label ids from ``"all"``, a name, ``"a,b"``, an int or a list of those; lists the valid names if unknown."""
+    if isinstance(values, (str, int, np.integer)):
+        values = [values]
+    ids: list[int] = []
+    for value in values:
+        if isinstance(value, str):
+            for part in (p.strip() for p in value.split(",") if p.strip()):
+                if part == "all":
+                    ids.extend(range(len(names)))
+                elif part in names:
+                    ids.append(names.index(part))
+                elif part.isdigit() and int(part) < len(names):
+                    ids.append(int(part))
+                else:
+                    raise DataError(f"unknown {kind} {part!r}; valid {kind}s: {', '.join(names)} (or 'all')")
+        elif 0 <= int(value) < len(names):
+            ids.append(int(value))
+        else:
+            raise DataError(f"{kind} label {value} out of range; valid: 0..{len(names) - 1} ({', '.join(names)})")
+    if not ids:
+        raise DataError(f"no {kind} given; valid {kind}s: {', '.join(names)} (or 'all')")
+    return ids
+
+
+def grid_labels(styles: Labels, contents: Labels, n: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Style and content ids ``[N]`` of ``generate``'s output: style-major, then content, then ``n`` repeats."""
+    style_ids = parse_labels(styles, STYLES, "style")
+    content_ids = parse_labels(contents, CONTENTS, "content")
+    if n < 1:
+        raise DataError(f"n must be a positive number of clips per label pair, got {n}")
+    pairs = [(s, c) for s in style_ids for c in content_ids for _ in range(n)]
+    return np.array([p[0] for p in pairs], np.int64), np.array([p[1] for p in pairs], np.int64)
 
 
 def parse_clip_name(path: str | os.PathLike) -> ClipName:

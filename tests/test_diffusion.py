@@ -419,3 +419,41 @@ def test_bad_input_raises_clear_errors(diffusion, mixture_1d):
         diffusion.ddpm_sample(mixture_1d, (3, 1), x_T=torch.zeros(2, 1))
     with pytest.raises(SmlibError, match="probability"):
         drop_labels(torch.zeros(2, dtype=torch.long), torch.zeros(2, dtype=torch.long), 1.2, 0.0, None, 8, 6)
+
+
+# --------------------------------------------------------------------------- inpainting
+
+
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+def test_inpainting_holds_the_known_part_and_resampling_samples_the_rest_conditionally(diffusion, sampler):
+    """Two clusters at (-2, -2) and (2, 2), std 0.5: knowing x = 2 puts y in the second, y ~ N(2, 0.5^2).
+
+    Plain replacement leaves about 2% of the samples in the wrong cluster and the mean 0.2 low
+    (the unknown part never learns of the known one early enough); one RePaint resampling per
+    step fixes it (measured with this exact denoiser: mean 1.75 -> 1.97, std 0.73 -> 0.49).
+    """
+    from smlib.diffusion import Inpainting
+
+    model = GaussianMixtureDenoiser(diffusion, means=[[-2.0, -2.0], [2.0, 2.0]], stds=0.5)
+    n = 2000
+    known = torch.zeros(n, 2, dtype=F64)
+    known[:, 0] = 2.0
+    mask = torch.tensor([[1.0, 0.0]], dtype=F64)
+    results = {}
+    for resample in (0, 1):
+        inpaint = Inpainting(known, mask, resample=resample)
+        if sampler == "ddim":
+            x = diffusion.ddim_sample(model, (n, 2), sampling_steps=50, eta=1.0, generator=seeded(40), dtype=F64,
+                                      inpaint=inpaint, clip_x0=None).x0
+        else:
+            x = diffusion.ddpm_sample(model, (n, 2), generator=seeded(40), dtype=F64, inpaint=inpaint, clip_x0=None).x0
+        assert torch.equal(x[:, 0], known[:, 0])  # exactly the known values
+        results[resample] = x[:, 1]
+    plain, resampled = results[0], results[1]
+    assert (plain < 0).double().mean() > 0.01 and abs(plain.mean().item() - 2.0) > 0.15
+    assert (resampled < 0).double().mean() < 0.005 and abs(resampled.mean().item() - 2.0) < 0.06
+    assert abs(resampled.std().item() - 0.5) < 0.06
+    with pytest.raises(SmlibError, match="does not broadcast"):
+        Inpainting(known, torch.ones(3, 3))
+    with pytest.raises(SmlibError, match="known values have shape"):
+        diffusion.ddim_sample(model, (5, 2), inpaint=Inpainting(known, mask))

@@ -9,6 +9,7 @@ import torch
 
 from smlib.errors import SmlibError
 from smlib.losses import (
+    foot_skate_loss,
     ABLATIONS,
     TERMS,
     LossWeights,
@@ -136,7 +137,7 @@ def test_shape_mismatch_is_an_error():
 
 
 def all_terms() -> dict[str, torch.Tensor]:
-    order = ("noise", "foot", "root", "adversarial", "velocity", "acceleration")  # values 1..6
+    order = ("noise", "foot", "root", "adversarial", "velocity", "acceleration", "foot_skate")  # values 1..7
     assert set(order) == set(TERMS)
     return {name: torch.tensor(float(i + 1), requires_grad=True) for i, name in enumerate(order)}
 
@@ -202,3 +203,19 @@ def test_loss_weights_validate_and_round_trip():
         LossWeights(physical_target="clip")
     with pytest.raises(SmlibError, match="unknown loss term"):
         LossWeights().enabled("style")
+
+
+def test_foot_skate_loss_counts_only_planted_steps():
+    feet = torch.zeros(2, 5, 4, 3, dtype=torch.float64)
+    feet[:, :, 0, 0] = torch.arange(5.0)  # the left ankle slides 1 unit per frame in x
+    feet[:, :, 1, 1] = torch.arange(5.0)  # the left toe lifts (y): vertical, not a slide
+    contacts = torch.zeros(2, 4, 5, dtype=torch.float64)
+    assert foot_skate_loss(feet, contacts).item() == 0.0  # nothing planted
+    contacts[:, 0, 1:4] = 1  # the ankle is down at frames 1..3: steps 1->2 and 2->3 count
+    contacts[:, 1] = 1
+    # 4 planted steps of the ankle (2 per clip) slide 1^2, 8 of the toe slide 0: mean 4 / 12
+    assert foot_skate_loss(feet, contacts).item() == pytest.approx(4 / 12)
+    weighted = foot_skate_loss(feet, contacts, torch.tensor([1.0, 0.0], dtype=torch.float64))
+    assert weighted.item() == pytest.approx(2 / 12)
+    with pytest.raises(SmlibError, match=r"\[B, T, 4, 3\]"):
+        foot_skate_loss(feet[..., :2], contacts)

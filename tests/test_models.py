@@ -320,3 +320,37 @@ def test_runs_on_cuda():
     out = model(x, t, s, c)
     disc(out["eps"], out["root"], torch.sigmoid(out["contacts"]), s, c).mean().backward()
     assert out["eps"].device.type == "cuda"
+
+
+def test_edm_preconditioning_copies_a_clean_input_and_is_the_v_form_at_unit_sigma():
+    from smlib.diffusion import Diffusion
+
+    diffusion = Diffusion()
+    cfg = tiny(prediction="x0", preconditioning="edm", skip_kernel=0)
+    model = Denoiser(cfg, diffusion)
+    randomise_zero_layers(model)
+    x, _, style, content = batch(cfg)
+    t = torch.tensor([0, 500, 999])
+    c_skip, c_out, c_in = model.preconditioning(t)
+    a, b = diffusion.sqrt_alphas_cumprod[t].float(), diffusion.sqrt_one_minus_alphas_cumprod[t].float()
+    torch.testing.assert_close(c_skip.flatten(), a)  # sigma_data = 1: (c_skip, c_out, c_in) = (a, b, 1)
+    torch.testing.assert_close(c_out.flatten(), b)
+    torch.testing.assert_close(c_in.flatten(), torch.ones(3))
+    zero = torch.zeros(3, dtype=torch.long)
+    out = model(x, zero, style, content)["x0"]
+    # at t = 0 the estimate is the input, up to b_0 = 0.01 times the (random) network's output ...
+    network = (out - a[0] * x) / b[0]
+    assert network.abs().mean() > 0.1 and (out - x).pow(2).mean().sqrt() < 0.02
+    plain = Denoiser(tiny(prediction="x0", skip_kernel=0))  # ... which a plain x0 model is not
+    randomise_zero_layers(plain)
+    assert (plain(x, zero, style, content)["x0"] - x).pow(2).mean().sqrt() > 0.5
+    torch.testing.assert_close(model.loss_weight(t).flatten(), b.pow(-2))
+    half = Denoiser(tiny(prediction="x0", preconditioning="edm", sigma_data=0.5), diffusion)
+    c_skip, c_out, c_in = half.preconditioning(t)
+    s2 = 0.25
+    torch.testing.assert_close(c_in.flatten(), (b**2 + a**2 * s2).rsqrt())
+    torch.testing.assert_close(c_skip.flatten(), a * s2 / (b**2 + a**2 * s2))
+    with pytest.raises(SmlibError, match="needs the noise schedule"):
+        Denoiser(cfg)
+    with pytest.raises(SmlibError, match="prediction='x0'"):
+        tiny(preconditioning="edm", prediction="eps")

@@ -113,3 +113,30 @@ def test_integrate_root_is_smooth_where_the_root_head_is_not():
     with pytest.raises(DataError, match="root_velocity_std"):
         N.Normalizer(np.zeros(128), np.ones(128), np.zeros(128, bool)).root_velocity(noisy)
 
+
+
+def test_local_root_steps_integrate_back_and_do_not_depend_on_the_world_direction(windows):
+    """The local steps of a root turned about the vertical are the same; integrating them gives the root."""
+    wrapped = windows.copy()
+    wrapped[..., 127] = N._wrap_angle(wrapped[..., 127])
+    norm = N.Normalizer.fit(wrapped)
+    raw = torch.from_numpy(wrapped[..., 124:128].transpose(0, 2, 1).copy())
+    root = norm.root_normalized(raw)
+    steps = norm.root_velocity(root, "local")
+    assert torch.allclose(norm.integrate_root(root, steps, "local"), root, atol=1e-9)
+    turned = raw.clone()
+    angle = 1.3
+    turned[:, 0] = raw[:, 0] * np.cos(angle) + raw[:, 2] * np.sin(angle)
+    turned[:, 2] = -raw[:, 0] * np.sin(angle) + raw[:, 2] * np.cos(angle)
+    turned[:, 3] = N._wrap_angle(raw[:, 3] + angle)
+    local = N.root_steps(raw, "local")
+    assert torch.allclose(N.root_steps(turned, "local"), local, atol=1e-9)
+    assert not torch.allclose(N.root_steps(turned, "world"), N.root_steps(raw, "world"), atol=1e-3)
+    # a body facing +Z (yaw 0) that steps +1 in z walks forward; facing +X (yaw pi/2) and stepping +1 in x too
+    for yaw, step in ((0.0, (0.0, 0.0, 1.0)), (np.pi / 2, (1.0, 0.0, 0.0))):
+        walk = torch.zeros(1, 4, 2, dtype=torch.float64)
+        walk[0, :3, 1] = torch.tensor(step)
+        walk[0, 3] = yaw
+        assert torch.allclose(N.root_steps(walk, "local")[0, :, 0], torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64))
+    with pytest.raises(DataError, match="root frame 'body'"):
+        N.root_steps(raw, "body")

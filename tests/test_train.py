@@ -259,3 +259,97 @@ def test_ddp_two_ranks_end_identical(npz, tmp_path):
     model.load_state_dict(state["model"])
     assert T.parameter_digest(model) == digests[0]
 
+
+
+# ----------------------------------------------------------------------------- the adversarial game
+
+
+class RecordingDisc(torch.nn.Module):
+    """Scores every patch with one learnable constant and records what it was shown."""
+
+    def __init__(self, score: float):
+        super().__init__()
+        self.score = torch.nn.Parameter(torch.tensor(score))
+        self.seen: list[tuple] = []
+
+    def forward(self, x0, root=None, contacts=None, style=None, content=None):
+        self.seen.append((x0.detach(), None if contacts is None else contacts.detach()))
+        return self.score.expand(len(x0), 8) + 0 * x0.mean(dim=(1, 2))[:, None]
+
+
+def build_parts(small, **changes):
+    cfg = tiny_config(**changes)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, n_channels=len(small.normalizer.active)))
+    parts, _ = T._build(cfg, small.normalizer, torch.device("cpu"), 1, None, 0)
+    tensors = T._training_tensors(small)
+    return parts, {k: v[:8] for k, v in tensors.items()}
+
+
+def test_the_generator_term_is_the_generators_objective_not_the_discriminators(small):
+    """B2: the reference added D's own loss to the generator's; here it is (D(fake) - 1)^2."""
+    parts, batch = build_parts(small)
+    parts.disc = parts.disc_core = RecordingDisc(0.3)
+    terms, disc = T.loss_terms(parts, batch, torch.Generator().manual_seed(0))
+    assert terms["adversarial"].item() == pytest.approx((0.3 - 1) ** 2)
+    assert disc["loss"].item() == pytest.approx((0.3 - 1) ** 2 + 0.3**2)  # Eq. 11, what D minimises
+    assert disc["real"].item() == pytest.approx(0.3) and disc["fake"].item() == pytest.approx(0.3)
+    # the generator's term moves the denoiser so that a fixed linear D scores its clips higher
+    parts, batch = build_parts(small)
+    generator = torch.Generator()
+    before = []
+    for step in range(2):
+        generator.manual_seed(7)
+        terms, _ = T.loss_terms(parts, batch, generator)
+        before.append(terms["adversarial"].item())
+        if step == 0:
+            parts.opt.zero_grad()
+            terms["adversarial"].backward()
+            parts.opt.step()
+    assert before[1] < before[0]
+
+
+def test_the_discriminator_sees_real_and_generated_clips_in_the_same_form(small):
+    parts, batch = build_parts(small, clip_x0=2.0)
+    parts.disc = parts.disc_core = RecordingDisc(0.5)
+    T.loss_terms(parts, batch, torch.Generator().manual_seed(0))
+    fake_for_generator, both = parts.disc_core.seen
+    real, fake = both[0][:8], both[0][8:]
+    assert batch["x"].abs().max() > 2.0  # real windows do exceed the clamp ...
+    assert real.abs().max() <= 2.0 and fake.abs().max() <= 2.0  # ... and both sides are clamped alike
+    for contacts in (both[1][:8], both[1][8:], fake_for_generator[1]):
+        assert set(contacts.unique().tolist()) <= {0.0, 1.0}  # 0/1 on both sides
+
+
+def test_hard_contacts_are_exact_in_value_and_soft_in_gradient():
+    logits = torch.tensor([-2.0, 0.5, 3.0], requires_grad=True)
+    hard = T.hard_contacts(logits)
+    assert hard.tolist() == [0.0, 1.0, 1.0]
+    hard.sum().backward()
+    sigmoid = torch.sigmoid(logits.detach())
+    torch.testing.assert_close(logits.grad, sigmoid * (1 - sigmoid))
+
+
+def test_history_logs_the_discriminators_game(small, tmp_path):
+    history = T.train(tiny_config(max_steps=4), small, tmp_path, progress=False)
+    for key in ("disc", "d_real", "d_fake"):
+        assert len(history[key]) == 4 and np.isfinite(history[key]).all()
+
+
+def test_foot_skate_term_trains_and_is_off_in_the_paper_form(small, tmp_path):
+    cfg = tiny_config(max_steps=2, losses=losses.LossWeights(foot_skate=1.0))
+    history = T.train(cfg, small, tmp_path, progress=False)
+    assert "foot_skate" in history and np.isfinite(history["foot_skate"]).all()
+    assert "foot_skate" not in T.active_terms(tiny_config())
+    assert "foot_skate" not in T.active_terms(T.apply_switches(cfg, no_physical=True))
+
+
+def test_set_overrides_reach_nested_fields_and_name_bad_keys():
+    cfg = T.apply_overrides(T.TrainConfig(), ["model.width=48", "losses.velocity=10", "lr=1e-4",
+                                               "model.width_mult=[1,2]", "model.preconditioning=edm",
+                                               "model.prediction=x0"])
+    assert (cfg.model.width, cfg.losses.velocity, cfg.lr, cfg.model.width_mult) == (48, 10.0, 1e-4, (1, 2))
+    assert cfg.model.preconditioning == "edm" and isinstance(cfg.losses.velocity, float)
+    with pytest.raises(SmlibError, match="unknown key 'widht'"):
+        T.apply_overrides(T.TrainConfig(), ["model.widht=3"])
+    with pytest.raises(SmlibError, match="expected KEY=VALUE"):
+        T.apply_overrides(T.TrainConfig(), ["model.width"])

@@ -113,7 +113,7 @@ def test_long_clips_are_subsampled_and_the_json_stays_small(clips) -> None:
 
 
 def test_display_goes_through_the_plotly_mimetype_only(clips, monkeypatch) -> None:
-    IPython = pytest.importorskip("IPython", reason="IPython comes with the notebooks extra")
+    pytest.importorskip("IPython", reason="IPython comes with the notebooks extra")
     import IPython.display
 
     shown = []

@@ -1,0 +1,462 @@
+"""Editing a clip with the trained model: style transfer that keeps the clip, trajectory following,
+in-betweening and long clips.
+
+Everything here is one mechanism of ``smlib.diffusion``, **inpainting**: the part of the sample
+that is known is held to the source through the chain (``diffusion.Inpainting``), and the model
+fills in the rest. What is known differs:
+
+- **style transfer** (``transfer``): the whole pose is noised to ``t0`` and regenerated under the
+  new style (SDEdit, or DDIM inversion); the source's **root path and facing are kept** exactly
+  (the paper's model regresses the root with a head, so a transfer that trusts the head would
+  throw the source's path away);
+- **trajectory following** (``follow_path``): nothing of the pose is known, the root path is;
+- **in-betweening** (``inbetween``): the first and last frames are known, the ones between are not;
+- **long clips** (``generate_long``): each window's first frames are the previous window's last.
+
+In the multi-task model the root is a head, not a diffused channel, so "keeping" or "following"
+a root cannot be done by replacement. Two things do it: the output's root is the given one
+(``Run.decode(root=...)``), and **reconstruction guidance** (``RootGuidance``, after Ho et al.'s
+video diffusion, 2022) steers the pose so that the root head agrees with the given path: each
+step's clean estimate is moved down the gradient of the root head's error. Without it the legs
+walk at the model's own pace while the body follows another path, and the feet slide.
+Notebooks/06, sections 6-8, teach it and measure both (decision D14).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from smlib.bvh import Motion, read_bvh
+from smlib.diffusion import DEFAULT_CLIP_X0, ClassifierFreeGuidance, Inpainting
+from smlib.errors import DataError, SmlibError
+from smlib.features import motion_to_features
+from smlib.layout import CONTACT_CHANNELS, GROUND_CHANNELS, N_FEATURES, N_MOTION, YAW_CHANNEL
+from smlib.normalize import _wrap_angle
+from smlib.runs import Run
+from smlib.skeleton import JOINT_NAMES
+from smlib.xia import CONTENTS, STYLES, parse_clip_name, parse_labels
+
+METHODS = ("sdedit", "inversion")
+#: Channels of the local root steps the guidance matches: forward, left and the turn (not the height).
+GUIDED_STEPS = (0, 2, 3)
+
+
+# ----------------------------------------------------------------------------------- clips in
+def load_clip(clip: Any) -> tuple[np.ndarray, int | None, int | None]:
+    """Raw features ``[T, 132]`` at 30 fps of a BVH path, a ``Motion`` or a feature array, with the
+    style and content labels its file name tells (None when it does not).
+
+    A BVH file must exist and be on the 31-joint CMU skeleton of the Xia data; other frame
+    rates are resampled to the nearest whole step to 30 fps.
+    """
+    style = content = None
+    if isinstance(clip, (str, Path)):
+        path = Path(clip)
+        if not path.is_file():
+            raise DataError(f"{path}: no such file (expected a BVH file on the 31-joint CMU skeleton)")
+        try:
+            name = parse_clip_name(path)
+            style, content = name.style_label, name.content_label
+        except DataError:
+            pass
+        clip = read_bvh(path)
+    if isinstance(clip, Motion):
+        if tuple(clip.joint_names) != JOINT_NAMES:
+            raise DataError(f"the clip has {clip.n_joints} joints starting {list(clip.joint_names[:4])}; expected "
+                            f"the 31-joint CMU skeleton of the Xia data: {', '.join(JOINT_NAMES)}")
+        step = max(1, round((1 / 30) / clip.frame_time))
+        return motion_to_features(clip, downsample=step), style, content
+    features = clip.detach().cpu().numpy() if isinstance(clip, torch.Tensor) else np.asarray(clip, np.float64)
+    if features.ndim != 2 or features.shape[1] != N_FEATURES:
+        raise SmlibError(f"expected a BVH path, a Motion or features [T, {N_FEATURES}]; got shape {features.shape}")
+    return features, style, content
+
+
+def check_length(run: Run, n_frames: int, what: str = "the clip") -> None:
+    """SmlibError unless the network can take ``n_frames`` (at least two of its lowest-resolution steps)."""
+    shortest = 2 * run.config.model.time_multiple
+    if not isinstance(n_frames, (int, np.integer)) or n_frames < shortest:
+        raise SmlibError(f"{what} has {n_frames} frames; the network needs at least {shortest} "
+                         f"(2 x its time step of {run.config.model.time_multiple} frames)")
+
+
+# ----------------------------------------------------------------------------------- guidance
+class RootGuidance(nn.Module):
+    """Reconstruction guidance on the root head: steer the pose so the root head follows a path.
+
+    ``target [B, 4, T - 1]`` are the wanted root steps in the model's root frame and units
+    (``Normalizer.root_velocity``); ``mask [B, 1, T - 1]`` (optional) says which steps count.
+    Each call runs the model with gradients on, measures the root head's squared error on the
+    forward, left and turning steps, ``L = sum (v_hat(x_t) - target)^2``, and moves the clean
+    estimate against its gradient: ``x0_hat <- x0_hat - scale * grad_{x_t} L`` (Ho et al. 2022,
+    Eq. 8). One backward pass per step; the samplers run it under ``torch.no_grad`` and this
+    wrapper turns gradients on for itself.
+    """
+
+    def __init__(self, model: nn.Module, target: Tensor, scale: float = 1.0, mask: Tensor | None = None):
+        super().__init__()
+        if getattr(model, "prediction", "eps") != "x0":
+            raise SmlibError("RootGuidance needs a model that predicts x0 (the preconditioned or x0 denoiser)")
+        self.model, self.target, self.scale = model, target, float(scale)
+        self.mask = torch.ones_like(target[:, :1]) if mask is None else mask
+        self.prediction = "x0"
+        self.null_style, self.null_content = getattr(model, "null_style", None), getattr(model, "null_content", None)
+
+    def forward(self, x_t: Tensor, t: Tensor, **cond: Any) -> dict[str, Tensor]:
+        with torch.enable_grad():
+            x = x_t.detach().requires_grad_(True)
+            out = self.model(x, t, **cond)
+            velocity = out["root_velocity"][:, list(GUIDED_STEPS)]
+            error = (velocity - self.target[:, list(GUIDED_STEPS)]).square() * self.mask
+            (gradient,) = torch.autograd.grad(error.sum(), x)
+        return {key: value.detach() for key, value in out.items()} | {"x0": out["x0"].detach() - self.scale * gradient}
+
+
+def _model(run: Run, guidance: float, target: Tensor | None, root_guidance: float,
+           mask: Tensor | None = None) -> nn.Module:
+    """The denoiser wrapped in classifier-free guidance and/or root guidance, as asked."""
+    model: nn.Module = run.model
+    if guidance:
+        model = ClassifierFreeGuidance(model, guidance, 0.0)
+    if target is not None and root_guidance > 0:
+        model = RootGuidance(model, target, root_guidance, mask)
+    return model
+
+
+# ----------------------------------------------------------------------------------- roots out
+def root_of(features: np.ndarray) -> np.ndarray:
+    """The raw root channels x, y, z, yaw ``[..., T, 4]`` of features."""
+    return np.asarray(features)[..., N_MOTION - 4:N_MOTION]
+
+
+def with_root(features: np.ndarray, root: np.ndarray, keep_height: bool = False) -> np.ndarray:
+    """``features [..., T, 132]`` with the ground path (x, z) and facing (yaw) of ``root [..., T, 4]``.
+
+    The height stays the generated one unless ``keep_height`` (a style may carry the body lower
+    or higher; its path and facing are the source's).
+    """
+    out = np.array(features, dtype=np.float64)
+    channels = [*GROUND_CHANNELS, YAW_CHANNEL] + ([GROUND_CHANNELS[0] + 1] if keep_height else [])
+    offset = N_MOTION - 4
+    out[..., channels] = np.asarray(root)[..., [c - offset for c in channels]]
+    return out
+
+
+def path_steps(run: Run, root: np.ndarray) -> Tensor:
+    """The root steps ``[B, 4, T - 1]`` of raw roots ``[B, T, 4]`` in the model's frame and units:
+    the target of ``RootGuidance``."""
+    raw = torch.as_tensor(np.asarray(root, np.float64).transpose(0, 2, 1).copy())
+    z = run.normalizer.root_normalized(raw)
+    return run.normalizer.root_velocity(z, run.config.model.root_frame).float().to(run.device)
+
+
+# ----------------------------------------------------------------------------------- transfer
+@torch.no_grad()
+def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = "sdedit",
+             content: str | int | None = None, source_style: str | int | None = None,
+             source_content: str | int | None = None, sampling_steps: int = 50, guidance: float = 0.0,
+             keep_root: bool = True, root_guidance: float = 0.0, keep_contacts: bool = False, seed: int = 0,
+             clip_x0: Any = DEFAULT_CLIP_X0) -> np.ndarray:
+    """Re-style one real clip (of any length) into every style in ``style``: ``[len(style), T, 132]``.
+
+    Args:
+        clip: a BVH path (120 fps Xia files are downsampled to 30 fps), a ``Motion`` or features ``[T, 132]``.
+        style: the target style(s): names, ids or ``"all"``.
+        t0: how far into the chain, a fraction in [0, 1]: 0 keeps the pose, 1 regenerates it.
+        method: ``"sdedit"`` (noise the clip to ``t0`` with fresh noise, then DDIM-denoise under
+            the new labels; Meng et al. 2021) or ``"inversion"`` (deterministic DDIM inversion under
+            the clip's own labels up to ``t0``, then regenerate under the new ones). The paper poses
+            transfer and synthesis as one problem but gives no procedure; these are the standard two.
+        content: the content label to generate (default: the clip's own).
+        source_style, source_content: the clip's labels when its file name does not tell them.
+        keep_root: keep the source's ground path and facing exactly (default); False lets the
+            model's root head re-time and re-path the clip.
+        root_guidance: the ``RootGuidance`` scale towards the source's root steps (0: off).
+        keep_contacts: give the result the source's foot contacts (so the foot clean-up pins the
+            feet where the source's were).
+    """
+    if method not in METHODS:
+        raise SmlibError(f"unknown transfer method {method!r}; choose from {', '.join(METHODS)}")
+    features, named_style, named_content = load_clip(clip)
+    check_length(run, len(features))
+    if source_style is not None:
+        (named_style,) = parse_labels(source_style, STYLES, "style")
+    if source_content is not None:
+        (named_content,) = parse_labels(source_content, CONTENTS, "content")
+    target_content = named_content if content is None else parse_labels(content, CONTENTS, "content")[0]
+    if target_content is None:
+        raise SmlibError("the clip's content is unknown: pass content= (or source_content=), e.g. 'walk'")
+    if method == "inversion" and named_style is None:
+        raise SmlibError("inversion needs the clip's own style: pass source_style= (e.g. 'neutral')")
+    style_ids = parse_labels(style, STYLES, "style")
+    device, B = run.device, len(style_ids)
+    x0, _ = run.encode(features)
+    x0 = x0.expand(B, -1, -1).contiguous()
+    cond = dict(style=torch.as_tensor(style_ids, device=device),
+                content=torch.full((B,), target_content, dtype=torch.long, device=device))
+    source = None
+    if method == "inversion":
+        source = dict(style=torch.full((B,), named_style, dtype=torch.long, device=device),
+                      content=torch.full((B,), named_content if named_content is not None else target_content,
+                                         dtype=torch.long, device=device))
+    noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(int(seed))).to(device)
+    target = path_steps(run, np.repeat(root_of(features)[None], B, 0)) if root_guidance else None
+    model = _model(run, guidance, target, root_guidance)
+    result = run.diffusion.style_transfer(model, x0, t0, sampler="ddim", sampling_steps=sampling_steps,
+                                          source=source, noise=noise, clip_x0=clip_x0, **cond)
+    out = run.decode(result)
+    if keep_root:
+        out = with_root(out, np.repeat(root_of(features)[None], B, 0))
+    if keep_contacts:
+        out[..., CONTACT_CHANNELS] = features[None, :, CONTACT_CHANNELS]
+    return out
+
+
+# ----------------------------------------------------------------------------------- paths
+def read_path(path: Any) -> np.ndarray:
+    """A root path ``[T, 2 | 3]`` (x, z and optionally yaw in radians) from a BVH (its root is used),
+    a ``.npy`` / ``.csv`` file of those columns, or an array.
+
+    SmlibError for fewer than 2 frames, NaN or infinite values, or a jump: a step more than 10
+    times the median step and longer than 5 units (a teleport, not a path).
+    """
+    where = str(path) if isinstance(path, (str, Path)) else "path"
+    if isinstance(path, (str, Path)):
+        file = Path(path)
+        if not file.is_file():
+            raise DataError(f"{file}: no such file (expected a BVH, .npy or .csv path of x, z[, yaw] per frame)")
+        if file.suffix.lower() == ".bvh":
+            features, _, _ = load_clip(file)
+            values = root_of(features)[:, [0, 2, 3]]
+        elif file.suffix.lower() == ".npy":
+            values = np.load(file, allow_pickle=False)
+        elif file.suffix.lower() == ".csv":
+            text = file.read_text().strip().splitlines()
+            has_header = text and any(c.isalpha() for c in text[0].replace("e", "").replace("E", ""))
+            try:
+                values = np.loadtxt(text[1:] if has_header else text, delimiter=",", ndmin=2)
+            except ValueError as error:
+                raise DataError(f"{file}: not a CSV of numbers ({error})") from None
+        else:
+            raise DataError(f"{file}: unknown path file type {file.suffix!r}; expected .bvh, .npy or .csv")
+    else:
+        values = np.asarray(path, dtype=np.float64)
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 2 or values.shape[1] not in (2, 3):
+        raise DataError(f"{where}: path of shape {values.shape}; expected [T, 2] (x, z) or [T, 3] (x, z, yaw)")
+    if len(values) < 2:
+        raise DataError(f"{where}: a path needs at least 2 frames, got {len(values)}")
+    bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
+    if len(bad):
+        raise DataError(f"{where}: frame {bad[0]} holds NaN or infinite values; expected finite x, z[, yaw]")
+    steps = np.linalg.norm(np.diff(values[:, :2], axis=0), axis=1)
+    jump = np.flatnonzero((steps > 5.0) & (steps > 10 * max(np.median(steps), 1e-6)))
+    if len(jump):
+        raise DataError(f"{where}: jumps {steps[jump[0]]:.1f} units between frames {jump[0]} and "
+                        f"{jump[0] + 1}; expected a continuous path (median step {np.median(steps):.2f})")
+    return values
+
+
+def path_root(path: np.ndarray, height: float) -> np.ndarray:
+    """A raw root ``[T, 4]`` (x, y, z, yaw) walking ``path [T, 2 | 3]`` at ``height``.
+
+    Without a yaw column the body faces its direction of travel (``atan2(dx, dz)``, the features'
+    yaw convention), smoothed over a few frames, holding the last facing where it stands still.
+    """
+    x, z = path[:, 0], path[:, 1]
+    if path.shape[1] == 3:
+        yaw = _wrap_angle(path[:, 2])
+    else:
+        dx, dz = np.gradient(x), np.gradient(z)
+        moving = np.hypot(dx, dz) > 1e-3
+        angle = np.arctan2(dx, dz)
+        if not moving.any():
+            angle[:] = 0.0
+        else:  # hold the facing through still frames, from the nearest moving frame before (or after)
+            index = np.where(moving, np.arange(len(x)), 0)
+            np.maximum.accumulate(index, out=index)
+            index[: np.argmax(moving)] = np.argmax(moving)
+            angle = angle[index]
+        from scipy.ndimage import gaussian_filter1d
+
+        unwrapped = gaussian_filter1d(np.unwrap(angle), 2.0, mode="nearest")
+        yaw = _wrap_angle(unwrapped)
+    return np.stack([x, np.full_like(x, height), z, yaw], axis=1)
+
+
+@torch.no_grad()
+def follow_path(run: Run, path: Any, style: Any = "neutral", content: Any = "walk", *, n: int = 1,
+                sampling_steps: int = 50, root_guidance: float = 1.0, guidance: float = 0.0, seed: int = 0,
+                clip_x0: Any = DEFAULT_CLIP_X0) -> np.ndarray:
+    """Clips ``[n, T, 132]`` of ``style`` and ``content`` walking ``path`` (see ``read_path``).
+
+    The pose is generated from noise with ``RootGuidance`` towards the path's steps (so the legs
+    keep pace with it); the result's ground path and facing are the path itself, its height the
+    model's. ``T`` is the path's length.
+    """
+    values = read_path(path)
+    check_length(run, len(values), "the path")
+    (style_id,) = parse_labels(style, STYLES, "style")
+    (content_id,) = parse_labels(content, CONTENTS, "content")
+    height = float(run.normalizer.mean[N_MOTION - 3])  # the training clips' mean root height
+    root = np.repeat(path_root(values, height)[None], n, 0)
+    device = run.device
+    x_T = torch.randn((n, run.n_diffused, len(values)), generator=torch.Generator().manual_seed(int(seed))).to(device)
+    model = _model(run, guidance, path_steps(run, root), root_guidance)
+    result = run.diffusion.ddim_sample(model, x_T=x_T, sampling_steps=sampling_steps, clip_x0=clip_x0,
+                                       style=torch.full((n,), style_id, device=device),
+                                       content=torch.full((n,), content_id, device=device))
+    return with_root(run.decode(result), root)
+
+
+# ----------------------------------------------------------------------------------- in-betweening
+def _frame_mask(n_frames: int, keep_start: int, keep_end: int, like: Tensor) -> Tensor:
+    mask = torch.zeros(1, 1, n_frames, dtype=like.dtype, device=like.device)
+    mask[..., :keep_start] = 1
+    if keep_end:
+        mask[..., n_frames - keep_end:] = 1
+    return mask
+
+
+def _join_roots(generated: np.ndarray, source: np.ndarray, keep_start: int, keep_end: int) -> np.ndarray:
+    """The generated root ``[B, T, 4]`` between the kept frames, moved so it meets the source's root at
+    both joins: the path is anchored at the last kept start frame, and what it misses at the
+    first kept end frame is spread linearly over the frames between."""
+    out = np.array(generated, dtype=np.float64)
+    T = out.shape[1]
+    a, b = keep_start - 1, T - keep_end  # the last kept frame before the gap, the first after it
+    steps = np.diff(out, axis=1)
+    steps[..., 3] = _wrap_angle(steps[..., 3])
+    gap = np.cumsum(steps[:, a:b], axis=1)  # [B, b - a, 4] displacement from frame a
+    start = source[None, a]
+    if keep_end:
+        end = source[None, b]
+        miss = end - (start + gap[:, -1])
+        miss[..., 3] = _wrap_angle(miss[..., 3])
+        gap = gap + miss[:, None] * (np.arange(1, b - a + 1) / (b - a))[None, :, None]
+    out[:, a + 1 : b + 1] = start[:, None] + gap
+    out[..., 3] = _wrap_angle(out[..., 3])
+    out[:, : keep_start] = source[None, :keep_start]
+    if keep_end:
+        out[:, T - keep_end:] = source[None, T - keep_end:]
+    return out
+
+
+@torch.no_grad()
+def inbetween(run: Run, clip: Any, keep_start: int, keep_end: int, style: Any = None, content: Any = None, *,
+              n: int = 1, sampling_steps: int = 50, resample: int = 0, guidance: float = 0.0, seed: int = 0,
+              clip_x0: Any = DEFAULT_CLIP_X0) -> np.ndarray:
+    """Fill the frames between a clip's first ``keep_start`` and last ``keep_end`` frames: ``[n, T, 132]``.
+
+    The kept frames are known to the sampler (``Inpainting`` over whole frames, RePaint's
+    ``resample`` optional) and are the source's exactly in the result; the frames between are
+    generated in ``style`` (default the clip's own) and their root joins the source's at both
+    ends (``_join_roots``).
+    """
+    features, named_style, named_content = load_clip(clip)
+    T = len(features)
+    check_length(run, T)
+    if keep_start < 1 or keep_end < 0 or keep_start + keep_end >= T:
+        raise SmlibError(f"keep_start={keep_start} and keep_end={keep_end} leave no frame to fill in a clip of "
+                         f"{T} frames; expected keep_start >= 1, keep_end >= 0 and keep_start + keep_end < {T}")
+    style_id = parse_labels(style, STYLES, "style")[0] if style is not None else named_style
+    content_id = parse_labels(content, CONTENTS, "content")[0] if content is not None else named_content
+    if style_id is None or content_id is None:
+        raise SmlibError("the clip's labels are unknown: pass style= and content= (e.g. 'neutral', 'walk')")
+    device = run.device
+    x0, _ = run.encode(features)
+    known = x0.expand(n, -1, -1).contiguous()
+    inpaint = Inpainting(known, _frame_mask(T, keep_start, keep_end, known), resample)
+    x_T = torch.randn(known.shape, generator=torch.Generator().manual_seed(int(seed))).to(device)
+    model = _model(run, guidance, None, 0.0)
+    generator = torch.Generator(device=device).manual_seed(int(seed) + 1)
+    result = run.diffusion.ddim_sample(model, x_T=x_T, sampling_steps=sampling_steps, clip_x0=clip_x0,
+                                       inpaint=inpaint, generator=generator,
+                                       style=torch.full((n,), style_id, device=device),
+                                       content=torch.full((n,), content_id, device=device))
+    out = run.decode(result)
+    out[..., N_MOTION - 4:N_MOTION] = _join_roots(root_of(out), root_of(features), keep_start, keep_end)
+    kept = np.r_[0:keep_start, T - keep_end:T]
+    out[:, kept] = features[kept]
+    return out
+
+
+# ----------------------------------------------------------------------------------- long clips
+@dataclass
+class LongClip:
+    """What ``generate_long`` returns: the clips and where the windows were joined."""
+
+    features: np.ndarray  # [n, T, 132]
+    seams: list[int]  # first frame of each window after the first
+
+
+@torch.no_grad()
+def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int = 1, window: int = 64,
+                  overlap: int = 16, sampling_steps: int = 50, resample: int = 0, seed: int = 0,
+                  clip_x0: Any = DEFAULT_CLIP_X0) -> LongClip:
+    """Clips of any length by outpainting: ``window``-frame pieces, each one's first ``overlap``
+    frames held to the previous piece's last (``Inpainting``), the root integrated across them.
+
+    One window at a time keeps self-attention to the span it was trained near; the overlap
+    carries pose and velocity across each join, so there is no seam (measured by
+    ``evaluate.seam_jitter``).
+    """
+    check_length(run, int(n_frames), "the clip")
+    check_length(run, int(window), "the window")
+    if not 0 < overlap < window:
+        raise SmlibError(f"overlap={overlap}; expected 0 < overlap < window ({window})")
+    (style_id,) = parse_labels(style, STYLES, "style")
+    (content_id,) = parse_labels(content, CONTENTS, "content")
+    device = run.device
+    cond = dict(style=torch.full((n,), style_id, device=device), content=torch.full((n,), content_id, device=device))
+    noise = torch.Generator().manual_seed(int(seed))
+    generator = torch.Generator(device=device).manual_seed(int(seed) + 1)
+    pieces, seams, previous = [], [], None
+    done = 0
+    while done < n_frames:
+        length = window if previous is None else min(window, overlap + n_frames - done)
+        length = max(length, 2 * run.config.model.time_multiple)
+        x_T = torch.randn((n, run.n_diffused, length), generator=noise).to(device)
+        inpaint = None
+        if previous is not None:
+            known = torch.zeros_like(x_T)
+            known[..., :overlap] = previous.x0[..., -overlap:]
+            inpaint = Inpainting(known, _frame_mask(length, overlap, 0, known), resample)
+        result = run.diffusion.ddim_sample(run.model, x_T=x_T, sampling_steps=sampling_steps, clip_x0=clip_x0,
+                                           inpaint=inpaint, generator=generator, **cond)
+        raw = run.decode(result)
+        if previous is None:
+            pieces.append(raw)
+            done = length
+        else:
+            joined = _continue_root(pieces, raw, overlap)
+            pieces.append(joined[:, overlap:])
+            seams.append(done)
+            done += length - overlap
+        previous = result
+    features = np.concatenate(pieces, axis=1)[:, :n_frames]
+    return LongClip(features, [s for s in seams if s < n_frames])
+
+
+def _continue_root(pieces: list[np.ndarray], raw: np.ndarray, overlap: int) -> np.ndarray:
+    """``raw``'s root moved and turned so its overlap frames land on the clip so far."""
+    so_far = np.concatenate(pieces, axis=1)
+    anchor, start = root_of(so_far)[:, -overlap], root_of(raw)[:, 0]
+    turn = _wrap_angle(anchor[:, 3] - start[:, 3])  # [n]
+    out = np.array(raw)
+    root = root_of(out).copy()
+    ground = root[..., [0, 2]] - start[:, None, [0, 2]]
+    cos, sin = np.cos(turn)[:, None], np.sin(turn)[:, None]
+    # turning the facing by `turn` (yaw = atan2(f_x, f_z)) turns world vectors the same way
+    x = ground[..., 0] * cos + ground[..., 1] * sin
+    z = -ground[..., 0] * sin + ground[..., 1] * cos
+    root[..., 0], root[..., 2] = x + anchor[:, None, 0], z + anchor[:, None, 2]
+    root[..., 3] = _wrap_angle(root[..., 3] + turn[:, None])
+    out[..., N_MOTION - 4:N_MOTION] = root
+    return out

@@ -1,0 +1,160 @@
+"""smlib.editing on a tiny randomly initialised run: what is kept is kept, bad input is one clear error.
+
+Whether a trained model's transfers and edits are any good is measured by ``smlib evaluate
+--transfer`` and ``benchmarks/bench_editing.py`` (results in docs/results.md), not here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from smlib import editing
+from smlib.bvh import read_bvh
+from smlib.diffusion import Diffusion
+from smlib.errors import DataError, SmlibError
+from smlib.features import motion_to_features
+from smlib.models import Denoiser, ModelConfig
+from smlib.normalize import Normalizer
+from smlib.recipe import TrainConfig
+from smlib.runs import Run
+from smlib.windows import make_windows
+
+SOURCE = "neutral_01_000.bvh"
+
+
+def tiny_run(normalizer: Normalizer, seed: int = 0, root_frame: str = "local") -> Run:
+    cfg = ModelConfig(n_channels=len(normalizer.active), prediction="x0", preconditioning="edm", width=16,
+                      width_mult=(1, 2), n_heads=2, norm_groups=4, cond_dim=32, time_dim=16, head_width=16,
+                      attention_levels=(), root_frame=root_frame)
+    diffusion = Diffusion("linear", 1000)
+    torch.manual_seed(seed)
+    model = Denoiser(cfg, diffusion)
+    with torch.no_grad():  # move off the zero-initialised heads so outputs depend on the inputs
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return Run(model=model.eval(), diffusion=diffusion, normalizer=normalizer, config=TrainConfig(model=cfg),
+               step=0, history={}, data_hash="tiny", path=None)
+
+
+@pytest.fixture(scope="module")
+def clips(bvh_dir):
+    return {n: motion_to_features(read_bvh(bvh_dir / f"{n}.bvh")) for n in ("neutral_01_000", "old_13_000", "angry_18_000")}
+
+
+@pytest.fixture(scope="module")
+def run(clips):
+    return tiny_run(Normalizer.fit(np.concatenate([make_windows(c) for c in clips.values()])))
+
+
+def test_load_clip_names_a_missing_file_and_another_skeleton(tmp_path, bvh_dir):
+    with pytest.raises(DataError, match="nothing.bvh: no such file"):
+        editing.load_clip(tmp_path / "nothing.bvh")
+    motion = read_bvh(bvh_dir / SOURCE)
+    motion.joint_names[3] = "LeftKnee"
+    with pytest.raises(DataError, match="31-joint CMU skeleton.*Hips, LHipJoint, LeftUpLeg, LeftLeg"):
+        editing.load_clip(motion)
+    features, style, content = editing.load_clip(bvh_dir / SOURCE)
+    assert features.shape == (82, 132) and (style, content) == (3, 0)
+
+
+def test_transfer_keeps_the_source_path_and_facing_of_a_whole_clip(run, bvh_dir, clips):
+    source = clips["neutral_01_000"]
+    out = editing.transfer(run, bvh_dir / SOURCE, "all", t0=0.5, sampling_steps=10)
+    assert out.shape == (8, 82, 132) and np.isfinite(out).all()
+    for channel in (124, 126, 127):  # x, z and yaw exactly; the height is the model's
+        assert np.array_equal(out[:, :, channel], np.broadcast_to(source[:, channel], (8, 82)))
+    free = editing.transfer(run, bvh_dir / SOURCE, "old", t0=0.5, sampling_steps=10, keep_root=False)
+    assert not np.allclose(free[0, :, 124], source[:, 124])
+    contacts = editing.transfer(run, bvh_dir / SOURCE, "old", t0=0.5, sampling_steps=10, keep_contacts=True)
+    assert np.array_equal(contacts[0, :, 128:], source[:, 128:])
+    guided = editing.transfer(run, bvh_dir / SOURCE, "old", t0=0.5, sampling_steps=10, root_guidance=1.0)
+    assert guided.shape == (1, 82, 132) and not np.allclose(guided[0, :, :124], contacts[0, :, :124])
+
+
+def test_root_guidance_moves_the_root_head_towards_the_target(run, clips):
+    source = clips["neutral_01_000"][None]
+    x0, _ = run.encode(source)
+    target = editing.path_steps(run, editing.root_of(source))
+    t = torch.full((1,), 300)
+    x_t = run.diffusion.q_sample(x0, t, generator=torch.Generator().manual_seed(0))
+    cond = dict(style=torch.tensor([3]), content=torch.tensor([0]))
+    plain = run.model(x_t, t, **cond)
+    guided = editing.RootGuidance(run.model, target, scale=0.5)(x_t, t, **cond)
+    assert not torch.equal(plain["x0"], guided["x0"])
+    moved = x_t + (guided["x0"] - plain["x0"]) * 0.01  # a small step along the guidance
+    error = lambda out: (out["root_velocity"][:, [0, 2, 3]] - target[:, [0, 2, 3]]).square().sum()
+    assert error(run.model(moved, t, **cond)) < error(plain)
+
+
+def test_read_path_accepts_bvh_npy_and_csv_and_names_bad_paths(tmp_path, bvh_dir):
+    from_bvh = editing.read_path(bvh_dir / SOURCE)
+    assert from_bvh.shape == (82, 3)
+    np.save(tmp_path / "path.npy", from_bvh[:, :2])
+    assert editing.read_path(tmp_path / "path.npy").shape == (82, 2)
+    (tmp_path / "path.csv").write_text("x,z\n" + "\n".join(f"{x},{z}" for x, z in from_bvh[:, :2]))
+    np.testing.assert_allclose(editing.read_path(tmp_path / "path.csv"), from_bvh[:, :2])
+    with pytest.raises(DataError, match="at least 2 frames, got 1"):
+        editing.read_path(np.zeros((1, 2)))
+    bad = from_bvh.copy()
+    bad[5, 0] = np.nan
+    with pytest.raises(DataError, match="frame 5 holds NaN"):
+        editing.read_path(bad)
+    bad = from_bvh.copy()
+    bad[40:, 0] += 50
+    with pytest.raises(DataError, match=r"jumps 49\.\d units between frames 39 and 40"):
+        editing.read_path(bad)
+    with pytest.raises(DataError, match="no such file"):
+        editing.read_path(tmp_path / "none.csv")
+    with pytest.raises(DataError, match=r"\[T, 2\]"):
+        editing.read_path(np.zeros((10, 5)))
+
+
+def test_path_root_faces_the_direction_of_travel():
+    t = np.linspace(0, 1, 40)
+    root = editing.path_root(np.stack([10 * t, np.zeros_like(t)], 1), height=17.0)  # walking +x
+    np.testing.assert_allclose(root[:, 3], np.pi / 2, atol=1e-6)  # facing +x is yaw pi/2
+    assert (root[:, 1] == 17.0).all()
+
+
+def test_follow_path_walks_the_given_path(run, bvh_dir):
+    path = editing.read_path(bvh_dir / "old_01_000.bvh")
+    out = editing.follow_path(run, path, "proud", "walk", n=2, sampling_steps=5)
+    assert out.shape == (2, len(path), 132)
+    np.testing.assert_array_equal(out[:, :, 124], np.broadcast_to(path[:, 0], (2, len(path))))
+    np.testing.assert_array_equal(out[:, :, 126], np.broadcast_to(path[:, 1], (2, len(path))))
+    with pytest.raises(SmlibError, match="path has 3 frames; the network needs at least 4"):
+        editing.follow_path(run, path[:3], "proud", "walk", sampling_steps=5)
+
+
+def test_inbetween_keeps_the_kept_frames_exactly_and_joins_the_root(run, bvh_dir, clips):
+    source = clips["neutral_01_000"]
+    out = editing.inbetween(run, bvh_dir / SOURCE, 10, 12, style="old", n=2, sampling_steps=8)
+    assert out.shape == (2, 82, 132)
+    kept = np.r_[0:10, 70:82]
+    assert np.array_equal(out[:, kept], np.broadcast_to(source[kept], (2, len(kept), 132)))
+    assert not np.allclose(out[:, 30:50, :124], source[30:50, :124])
+    steps = np.linalg.norm(np.diff(out[0, :, [124, 126]].T, axis=0), axis=1)
+    for join in (9, 69):  # the root has no jump where generated frames meet kept ones
+        assert steps[join] < 5 * np.median(steps) + 1e-6
+    with pytest.raises(SmlibError, match="leave no frame to fill"):
+        editing.inbetween(run, bvh_dir / SOURCE, 40, 42, sampling_steps=4)
+    with pytest.raises(SmlibError, match="keep_start >= 1"):
+        editing.inbetween(run, bvh_dir / SOURCE, 0, 5, sampling_steps=4)
+
+
+def test_generate_long_chains_windows_without_a_root_jump(run):
+    long = editing.generate_long(run, "proud", "walk", 150, window=48, overlap=12, sampling_steps=4)
+    assert long.features.shape == (1, 150, 132) and long.seams == [48, 84, 120]
+    ground = long.features[0][:, [124, 126]]
+    steps = np.linalg.norm(np.diff(ground, axis=0), axis=1)
+    for seam in long.seams:
+        assert steps[seam - 1] < 5 * np.median(steps) + 1e-6
+    with pytest.raises(SmlibError, match="overlap=48"):
+        editing.generate_long(run, "proud", "walk", 100, window=48, overlap=48)
+
+
+def test_the_network_refuses_clips_it_cannot_take(run):
+    with pytest.raises(SmlibError, match="has 3 frames; the network needs at least 4"):
+        editing.check_length(run, 3)
