@@ -14,7 +14,6 @@ dependencies:
   - matplotlib>=3.7
   - pillow>=9.0
   - tqdm>=4.60
-  - pooch>=1.7
   - plotly>=5.18
   - imageio-ffmpeg>=0.4.9
   - pytest>=7.4

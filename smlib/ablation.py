@@ -112,11 +112,10 @@ BUDGETS: dict[str, Budget] = {
     # CI and SMLIB_FAST=1: seconds per variant; the numbers only show that the machinery works.
     "quick": Budget("quick", "cpu", max_steps=4, n_samples=16, sampling_steps=4, classifier_steps=20,
                     n_boot=20, batch_size=16, device="cpu"),
-    # The 7-variant study in about 45 minutes on 2 laptop cores. Measured (committed study): one
-    # variant takes 570-860 s on one thread beside a second process, so two single-thread processes
-    # splitting the variants finish in ~45 min, plus ~15 s per evaluation (the full model alone
-    # trains at ~430 clips/s on 2 threads). 168 samples = 2 x 84 held-out labels.
-    "cpu": Budget("cpu", "cpu", max_steps=3000, n_samples=168, sampling_steps=50, n_boot=200, device="cpu"),
+    # The 7-variant study: 3000 steps per variant, 3-6 minutes each on one core (docs/results.md
+    # has the measured times). 108 samples = 2 x the 54 unpadded held-out windows, fewer than the
+    # 116 unpadded training windows, so the real floor is measured at the same count.
+    "cpu": Budget("cpu", "cpu", max_steps=3000, n_samples=108, sampling_steps=50, n_boot=200, device="cpu"),
     # Reference scale: Table 1's network and batch, the preset's 200k steps, 768 full-chain
     # DDPM samples per model as in the reference evaluation.
     "gpu": Budget("gpu", "gpu", max_steps=None, n_samples=768, sampler="ddpm", n_boot=200),

@@ -352,12 +352,14 @@ class Diffusion:
 
     # ----------------------------------------------------------------- timestep grids
 
-    def timestep_grid(self, sampling_steps: int, start: int | None = None) -> list[int]:
-        """A descending grid of ``sampling_steps`` evenly spaced timesteps from ``start`` (default: the last) to 0."""
+    def timestep_grid(self, sampling_steps: int, start: int | None = None, end: int = 0) -> list[int]:
+        """A descending grid of ``sampling_steps`` evenly spaced timesteps from ``start`` (default: the
+        last) down to ``end``; a sampler on it returns the clean estimate of its last step."""
         start = self.num_timesteps - 1 if start is None else self.check_timesteps(int(start))
         if not isinstance(sampling_steps, (int, np.integer)) or sampling_steps < 1:
             raise SmlibError(f"sampling_steps must be a positive int, got {sampling_steps!r}")
-        grid = np.round(np.linspace(start, 0, min(int(sampling_steps), start + 1))).astype(int)
+        end = min(self.check_timesteps(int(end)), start)
+        grid = np.round(np.linspace(start, end, min(int(sampling_steps), start - end + 1))).astype(int)
         return [int(t) for t in grid]
 
     def _check_grid(self, timesteps: Sequence[int]) -> list[int]:
@@ -492,7 +494,8 @@ class Diffusion:
 
     @torch.no_grad()
     def ddim_sample(self, model: Any, shape: Sequence[int] | None = None, *, sampling_steps: int = 50,
-                    timesteps: Sequence[int] | None = None, eta: float = 0.0, x_T: Tensor | None = None,
+                    timesteps: Sequence[int] | None = None, final_timestep: int = 0, eta: float = 0.0,
+                    x_T: Tensor | None = None,
                     generator: torch.Generator | None = None, clip_x0: ClipX0 = DEFAULT_CLIP_X0,
                     inpaint: Inpainting | None = None, progress: bool = False, callback: Callback | None = None,
                     device: torch.device | str | None = None, dtype: torch.dtype = torch.float32,
@@ -503,9 +506,11 @@ class Diffusion:
         Each step is ``ddim_step`` on the model's ``x0_hat`` at the current ``x_t`` (the reference
         fed the model the initial noise at every step, bug B4). A clamped ``x0_hat`` also
         re-derives ``eps_hat``, so the step stays consistent with ``x_t``. ``inpaint`` holds part
-        of the sample fixed (``Inpainting``).
+        of the sample fixed (``Inpainting``). ``final_timestep`` ends the grid early: the sample is the
+        model's clean estimate at that timestep (decision D15).
         """
-        grid = self._check_grid(timesteps) if timesteps is not None else self.timestep_grid(sampling_steps)
+        grid = (self._check_grid(timesteps) if timesteps is not None
+                else self.timestep_grid(sampling_steps, end=final_timestep))
         x = self._start_noise(model, shape, x_T, generator, device, dtype)
         return self._ddim_loop(model, x, grid, eta, clip_x0, generator, progress, callback, cond, inpaint)
 

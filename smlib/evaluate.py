@@ -47,6 +47,7 @@ from smlib.metrics import (  # noqa: F401  (re-exported)
     real_floor, resample_rows, root_speed,
 )
 from smlib.normalize import Normalizer
+from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run, check_data
 from smlib.windows import WindowSet
 
@@ -89,7 +90,8 @@ class GeneratedWindows:
 
 @torch.no_grad()
 def generate_windows(run: Run, styles: np.ndarray, contents: np.ndarray, sampler: str = "ddim",
-                     sampling_steps: int = 50, seed: int = 0, batch_size: int = 256) -> GeneratedWindows:
+                     sampling_steps: int = 50, seed: int = 0, batch_size: int = 256,
+                     final_timestep: int | None = None) -> GeneratedWindows:
     """Sample one window per (style, content) label pair from ``run``.
 
     Batched; DDIM (``sampling_steps`` network calls) or full-chain DDPM. The starting noise is
@@ -99,6 +101,7 @@ def generate_windows(run: Run, styles: np.ndarray, contents: np.ndarray, sampler
     """
     if sampler not in SAMPLERS:
         raise EvaluationError(f"unknown sampler {sampler!r}; expected one of {', '.join(SAMPLERS)}")
+    final_timestep = FINAL_TIMESTEP if final_timestep is None else final_timestep
     device = run.device
     noise_generator = torch.Generator().manual_seed(seed)
     step_generator = torch.Generator(device=device).manual_seed(seed + 1)  # DDPM's per-step noise
@@ -111,7 +114,7 @@ def generate_windows(run: Run, styles: np.ndarray, contents: np.ndarray, sampler
         x_T = torch.randn(shape, generator=noise_generator).to(device)
         if sampler == "ddim":
             result = run.diffusion.ddim_sample(run.model, x_T=x_T, sampling_steps=sampling_steps,
-                                               generator=step_generator, **cond)
+                                               final_timestep=final_timestep, generator=step_generator, **cond)
         else:
             result = run.diffusion.ddpm_sample(run.model, x_T=x_T, generator=step_generator, **cond)
         raws.append(run.decode(result))
@@ -251,7 +254,7 @@ def _motion(raw: np.ndarray, positions: np.ndarray) -> dict[str, float]:
 def evaluate_model(run: Run, data: PreparedData, classifiers: Classifiers | str | Path | None = None,
                    n_samples: int | None = None, sampler: str = "ddim", sampling_steps: int = 50, seed: int = 0,
                    batch_size: int = 256, n_boot: int | None = None, features_path: str | Path | None = None,
-                   split: str = "heldout", windows: str = "unpadded",
+                   split: str = "heldout", windows: str = "unpadded", final_timestep: int | None = None,
                    say: Callable[[str], None] = print) -> dict[str, Any]:
     """Score a trained run against the real windows of ``split`` (``"heldout"`` for results,
     ``"validation"`` for decisions) of ``data``, the data it was trained on.
@@ -294,7 +297,8 @@ def evaluate_model(run: Run, data: PreparedData, classifiers: Classifiers | str 
     n_boot = budget(200, 50) if n_boot is None else n_boot
     styles, contents, copied = matched_labels(reference.styles, reference.contents, n, seed, return_index=True)
     marks = {"classifiers": time.perf_counter()}
-    gen = generate_windows(run, styles, contents, sampler, sampling_steps, seed, batch_size)
+    final_timestep = FINAL_TIMESTEP if final_timestep is None else final_timestep
+    gen = generate_windows(run, styles, contents, sampler, sampling_steps, seed, batch_size, final_timestep)
     marks["sampling"] = time.perf_counter()
 
     train = data.train
@@ -319,6 +323,7 @@ def evaluate_model(run: Run, data: PreparedData, classifiers: Classifiers | str 
         "n_heldout": len(reference) if split == "heldout" else len(data.heldout), "n_train": len(train),
         "n_train_floor": len(train_unpadded), "sampler": sampler,
         "sampling_steps": sampling_steps if sampler == "ddim" else run.diffusion.num_timesteps, "seed": seed,
+        "final_timestep": final_timestep if sampler == "ddim" else 0,
         "checkpoint_step": int(getattr(run, "step", -1)), "data_hash": data.data_hash,
         "data_split": data.split_name,
         "classifier_heldout_content_accuracy": classifiers.report.get("heldout_content_accuracy"),

@@ -41,7 +41,7 @@ from . import skeleton
 from .bvh import Motion
 from .errors import DataError
 from .kinematics import forward_kinematics
-from .rotations import quat_between, quat_mul, quat_normalize, yaw_quat
+from .rotations import quat_between, quat_mul, quat_normalize, quat_to_matrix, yaw_quat
 
 from .layout import (  # noqa: F401  (the layout is smlib.layout's; these names are re-exported)
     CONTACT_CHANNELS, N_FEATURES, N_MOTION, POSITION_CHANNELS, ROOT_CHANNELS, ROTATION_CHANNELS, YAW_CHANNEL,
@@ -147,6 +147,29 @@ def joint_positions(features, n_joints: int = skeleton.N_JOINTS):
     rotations = xp.concatenate([root[..., None, :], rotations[..., 1:n_joints, :]], axis=-2)
     return forward_kinematics(rotations, features[..., POSITION_CHANNELS], skeleton.OFFSETS[:n_joints],
                               skeleton.PARENTS[:n_joints])
+
+
+def foot_positions(rotations: torch.Tensor, root: torch.Tensor) -> torch.Tensor:
+    """World positions ``[..., T, 4, 3]`` of the contact joints (left ankle, left toe, right ankle,
+    right toe), from the raw rotations of joints 0-10 ``[..., T, 11, 4]`` (the root's
+    facing-relative) and the raw root ``[..., T, 4]`` (x, y, z, yaw). Torch, differentiable.
+
+    The same positions as ``joint_positions``, computed along the two leg chains only (a dozen
+    small matrix products), which is what the trainer's foot-skate term needs on every step.
+    """
+    rotations = quat_normalize(rotations)
+    root_rotation = quat_mul(yaw_quat(root[..., 3]), rotations[..., 0, :])
+    matrices = quat_to_matrix(torch.cat([root_rotation[..., None, :], rotations[..., 1:, :]], dim=-2))
+    offsets = torch.as_tensor(np.array(skeleton.OFFSETS[:11]), dtype=rotations.dtype, device=rotations.device)
+    feet = []
+    for leg in ((1, 2, 3, 4, 5), (6, 7, 8, 9, 10)):
+        world, position = matrices[..., 0, :, :], root[..., :3]
+        for joint in leg:  # each joint's parent is the previous one (the first's is the root)
+            position = position + (world @ offsets[joint, :, None])[..., 0]
+            world = world @ matrices[..., joint, :, :]
+            if joint in skeleton.FOOT_JOINTS:
+                feet.append(position)
+    return torch.stack(feet, dim=-2)
 
 
 def gait_phase(contacts: np.ndarray) -> np.ndarray:

@@ -184,6 +184,17 @@ class Normalizer:
             return joined.transpose(-1, -2)
         return np.swapaxes(joined, -1, -2)
 
+    def joint_rotations(self, rot: torch.Tensor, n_joints: int) -> torch.Tensor:
+        """Raw (not renormalised) quaternions ``[B, T, n_joints, 4]`` of the first ``n_joints`` joints
+        from active rotation z-scores ``[B, C, T]`` (those joints' channels must all be active)."""
+        channels = np.arange(4 * n_joints)
+        where = np.searchsorted(self.active, channels)
+        if where.max() >= len(self.active) or not np.array_equal(self.active[where], channels):
+            raise DataError(f"joints 0..{n_joints - 1} have constant channels; their rotations are not diffused")
+        mean, std = (torch.as_tensor(a[channels, None], dtype=rot.dtype, device=rot.device) for a in (self.mean, self.std))
+        raw = rot[:, torch.as_tensor(where, device=rot.device)] * std + mean  # [B, 4 J, T]
+        return raw.transpose(1, 2).reshape(len(rot), rot.shape[-1], n_joints, 4)
+
     def _root_stats(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and std ``[4, 1]`` of the root channels, on ``like``'s device and dtype."""
         return tuple(torch.as_tensor(a[N_ROTATION:, None], dtype=like.dtype, device=like.device)

@@ -25,6 +25,9 @@ from smlib.losses import LossWeights
 from smlib.models import FINDLAY_NETWORK, ModelConfig
 
 PRESETS = ("cpu", "gpu")
+#: The last timestep smlib's DDIM sampling visits: the sample is the model's clean estimate there
+#: (``Diffusion.ddim_sample(final_timestep=...)``; decision D15, chosen on the validation clips).
+FINAL_TIMESTEP = 40
 #: The comparison models of Table 2 and the network each uses instead of the multi-task U-Net.
 BASELINE_NETWORKS: dict[str, dict[str, Any]] = {"ddpm": {"multitask": False}, "findlay": FINDLAY_NETWORK}
 BASELINES = tuple(BASELINE_NETWORKS)
@@ -77,11 +80,13 @@ class TrainConfig:
         if name not in PRESETS:
             raise SmlibError(f"unknown training preset {name!r}; valid presets: {', '.join(PRESETS)}")
         if name == "cpu":
-            # Decisions D4-D9 (docs/decisions.md): x0 prediction, the physical terms against the
-            # clip's own derivatives at weight 30; 7500 steps of batch 64.
-            weights = LossWeights(physical_target="data", velocity=30.0, acceleration=30.0)
-            cfg = cls(model=ModelConfig.preset("cpu", prediction="x0"), losses=weights, batch_size=64,
-                      max_steps=budget(7_500, 20), checkpoint_every=budget(500, 10))
+            # docs/decisions.md: EDM preconditioning on the filter skip (D6, D7), local root steps
+            # (D13), the physical terms against the clip at weight 30 (D9), the foot-skate term at
+            # 30 (D10); 7500 steps of batch 64.
+            model = ModelConfig.preset("cpu", prediction="x0", preconditioning="edm", root_frame="local")
+            weights = LossWeights(physical_target="data", velocity=30.0, acceleration=30.0, foot_skate=30.0)
+            cfg = cls(model=model, losses=weights, batch_size=64, max_steps=budget(7_500, 20),
+                      checkpoint_every=budget(500, 10))
         else:
             cfg = cls(model=ModelConfig.preset("gpu"), batch_size=128,
                       max_steps=budget(200_000, 20), checkpoint_every=budget(5000, 10))

@@ -41,7 +41,9 @@ CHECKPOINT_FORMAT = 3
 CHECKPOINT_NAME = "checkpoint.pt"
 #: What ``load_run`` needs; a full checkpoint adds model, disc, opt, disc_opt, rng, ... for resuming.
 SAMPLING_KEYS = ("ema", "step", "config", "normalizer", "data_hash", "data_split", "quaternion_signs",
-                 "label_counts", "format_version")
+                 "format_version")
+#: Kept by ``export_for_sampling`` when present: training windows per (style, content) pair.
+OPTIONAL_KEYS = ("label_counts",)
 
 
 def pretrained_dir() -> Path:
@@ -253,7 +255,7 @@ def load_run(path: str | os.PathLike | None = None, device: str | torch.device =
     return Run(model=model, diffusion=diffusion, normalizer=normalizer, config=cfg, step=int(state["step"]),
                history=read_history(ckpt_path.parent / "history.csv"), data_hash=str(state["data_hash"]),
                path=ckpt_path, quaternion_signs=str(state["quaternion_signs"]), data_split=str(state["data_split"]),
-               label_counts=state["label_counts"].numpy())
+               label_counts=state["label_counts"].numpy() if state.get("label_counts") is not None else None)
 
 
 def export_for_sampling(run_dir: str | os.PathLike, dst: str | os.PathLike) -> Path:
@@ -265,7 +267,7 @@ def export_for_sampling(run_dir: str | os.PathLike, dst: str | os.PathLike) -> P
     dst = Path(dst)
     dst = dst / CHECKPOINT_NAME if dst.suffix != ".pt" else dst
     source = Path(run_dir) if Path(run_dir).is_dir() else Path(run_dir).parent
-    save_checkpoint(dst, {key: state[key] for key in SAMPLING_KEYS})
+    save_checkpoint(dst, {key: state[key] for key in (*SAMPLING_KEYS, *OPTIONAL_KEYS) if key in state})
     for name in ("config.json", "history.csv"):
         if (source / name).exists() and (source / name).resolve() != (dst.parent / name).resolve():
             shutil.copyfile(source / name, dst.parent / name)

@@ -54,7 +54,7 @@ from tqdm.auto import tqdm
 from smlib import losses
 from smlib.data import PreparedData, load_dataset
 from smlib.diffusion import Diffusion, drop_labels
-from smlib.features import joint_positions
+from smlib.features import foot_positions
 from smlib.errors import CheckpointError, DataError, SmlibError, TrainingError  # noqa: F401 (re-exported)
 from smlib.files import atomic_write_json, atomic_write_text
 from smlib.layout import n_diffused, to_diffused
@@ -255,8 +255,8 @@ def loss_terms(parts: _Parts, batch: dict[str, torch.Tensor], generator: torch.G
         decoded_root = (parts.normalizer.integrate_root(out["root"], out["root_velocity"], core.cfg.root_frame)
                         if "root_velocity" in out else out["root"])
     if "foot_skate" in names:  # the estimate's legs against the clip's contacts (decision D10)
-        raw = parts.normalizer.merge(x0_hat, decoded_root)  # [B, T, 132], differentiable
-        feet = joint_positions(raw, n_joints=max(FOOT_JOINTS) + 1)[..., list(FOOT_JOINTS), :]
+        legs = parts.normalizer.joint_rotations(x0_hat, max(FOOT_JOINTS) + 1)  # [B, T, 11, 4]
+        feet = foot_positions(legs, parts.normalizer.root_raw(decoded_root).transpose(1, 2))
         weight = parts.diffusion.gather("alphas_cumprod", t, x0_hat).reshape(-1)
         terms["foot_skate"] = losses.foot_skate_loss(feet, contacts, weight)
     if "adversarial" not in names:

@@ -83,3 +83,44 @@ def test_ci_installs_pinned_torch_first_and_runs_the_readme_command():
     readme = (ROOT / "README.md").read_text()
     assert ci.index("torch==2.13.0") < ci.index('-e ".[dev]"')
     assert "python -m pytest" in readme and "python -m pytest" in ci
+
+
+def test_a_built_wheel_installs_and_samples_from_an_empty_folder(tmp_path):
+    """The wheel carries the pretrained model: `smlib sample` works with no checkout and no network.
+
+    The fresh virtual environment sees the packages already installed (torch, numpy, ...) through
+    --system-site-packages; only the wheel itself is installed into it, from the file.
+    """
+    import os
+    import subprocess
+    import venv
+
+    wheels = tmp_path / "wheels"
+    build = subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "--no-build-isolation",
+                            "--no-index", "-w", str(wheels), "-q"], capture_output=True, text=True, timeout=300)
+    assert build.returncode == 0, build.stderr[-2000:]
+    (wheel,) = wheels.glob("smlib-*.whl")
+    env_dir = tmp_path / "venv"
+    venv.EnvBuilder(system_site_packages=True, with_pip=True).create(env_dir)
+    python = env_dir / "bin" / "python"
+    install = subprocess.run([str(python), "-m", "pip", "install", "--no-deps", "--no-index", str(wheel), "-q"],
+                             capture_output=True, text=True, timeout=300)
+    assert install.returncode == 0, install.stderr[-2000:]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    clean = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "SMLIB_DATA", "SMLIB_FAST")}
+    env = {**clean, "PATH": f"{env_dir / 'bin'}{os.pathsep}{clean.get('PATH', '')}"}
+    where = subprocess.run([str(python), "-c", "import smlib, smlib.runs; print(smlib.__file__); "
+                            "print(smlib.runs.pretrained_checkpoint())"], cwd=empty, env=env, capture_output=True,
+                           text=True, timeout=120)
+    assert where.returncode == 0, where.stderr[-2000:]
+    module, checkpoint = where.stdout.split()
+    assert str(env_dir) in module and str(ROOT) not in module and Path(checkpoint).is_file()
+    version = subprocess.run([str(env_dir / "bin" / "smlib"), "--version"], cwd=empty, env=env, capture_output=True,
+                             text=True, timeout=120)
+    assert version.returncode == 0 and version.stdout.startswith("smlib "), version.stderr
+    sample = subprocess.run([str(env_dir / "bin" / "smlib"), "sample", "--style", "proud", "--content", "walk",
+                             "--n", "2", "--bvh", "--out", "out", "--quiet"], cwd=empty, env=env, capture_output=True,
+                            text=True, timeout=300)
+    assert sample.returncode == 0, sample.stderr[-2000:]
+    assert sorted(p.name for p in (empty / "out").glob("*.bvh")) == ["proud_walk_00.bvh", "proud_walk_01.bvh"]
