@@ -24,6 +24,7 @@ dependencies:
   - ipykernel>=6.25
   - nbformat>=5.9
   - nbconvert>=7.0
+  - nbgrader>=0.9
   - pip:
       - bvhio>=1.5
       - -e .

@@ -1,17 +1,24 @@
-"""Student copies of the notebooks, for course use.
+"""The notebooks as a graded course: the cell conventions, student copies, nbgrader metadata.
 
-Teachers keep the full notebooks (they run end to end under nbval). Exercises follow one
-convention (see docs/design.md):
+Teachers keep the full notebooks (they run end to end under nbval). Every notebook follows one
+convention (docs/teaching.md):
 
-- a markdown cell tagged ``exercise`` states the task;
-- a code cell tagged ``solution`` holds the answer between ``### BEGIN SOLUTION`` and
-  ``### END SOLUTION`` lines;
-- a code cell tagged ``check`` holds plain ``assert`` self-checks.
+- a markdown cell tagged ``exercise`` states a task; the code cell after it, tagged
+  ``solution``, holds the answer between ``### BEGIN SOLUTION`` and ``### END SOLUTION``; the
+  cell after that, tagged ``check``, calls a self-check from ``smlib.exercises`` (which switches
+  the library's own version off while the answer runs). A tag ``points-N`` on the check cell
+  gives its points (default 1). Later cells use the library's version, so a student who is
+  stuck can still run the rest;
+- a markdown cell tagged ``question`` asks an open question ("show that ...", "what happens
+  if ..."); the markdown cell after it, tagged ``answer``, holds the teachers' answer
+  (``points-N`` on it: graded by hand).
 
 ``python -m smlib.course student notebooks/ OUT/`` writes copies in which every solution block
-is replaced by ``raise NotImplementedError(...)`` (indentation kept), so the self-checks fail
-clearly until the student's answer is right. ``python -m smlib.course check notebooks/`` lists
-notebooks that break the convention.
+is replaced by ``raise NotImplementedError(...)`` and every answer by a placeholder.
+``python -m smlib.course mark notebooks/`` writes the nbgrader metadata (solution / grade /
+locked, grade ids, points) into the notebooks, so that nbgrader's ``generate_assignment`` and
+``autograde`` work on them as they are. ``python -m smlib.course check notebooks/`` lists the
+notebooks that break the convention; ``python -m smlib.course points notebooks/`` the points.
 """
 
 from __future__ import annotations
@@ -21,8 +28,14 @@ import json
 import re
 from pathlib import Path
 
+from smlib.files import atomic_write_text
+
 BEGIN, END = "### BEGIN SOLUTION", "### END SOLUTION"
 STUB = 'raise NotImplementedError("Exercise: replace this line with your answer")'
+ANSWER_PLACEHOLDER = "*Write your answer here.*"
+SUBSTANTIAL_LINES = 10  # an exercise whose answer has at least this many lines of code
+NBGRADER_SCHEMA = 3
+_POINTS = re.compile(r"^points-(\d+(?:\.\d+)?)$")
 
 
 def _source(cell: dict) -> str:
@@ -32,6 +45,15 @@ def _source(cell: dict) -> str:
 
 def _tags(cell: dict) -> set[str]:
     return set(cell.get("metadata", {}).get("tags", []))
+
+
+def points(cell: dict) -> float:
+    """The points of a check or answer cell: its ``points-N`` tag, else 1."""
+    for tag in _tags(cell):
+        match = _POINTS.match(tag)
+        if match:
+            return float(match.group(1))
+    return 1.0
 
 
 def strip_solution(source: str) -> str:
@@ -62,16 +84,55 @@ def strip_solution(source: str) -> str:
     return "\n".join(out)
 
 
+def solution_lines(source: str) -> int:
+    """Lines of code (not blank, not comments) between the solution markers."""
+    lines, inside, count = source.splitlines(), False, 0
+    for line in lines:
+        marker = line.strip()
+        if marker == BEGIN:
+            inside = True
+        elif marker == END:
+            inside = False
+        elif inside and marker and not marker.startswith("#"):
+            count += 1
+    return count
+
+
 def student_notebook(notebook: dict) -> dict:
-    """Return a copy of a notebook (nbformat 4 JSON dict) with the solutions stubbed out."""
+    """A copy of a notebook (nbformat 4 JSON dict) with the solutions stubbed and the answers removed."""
     copy = json.loads(json.dumps(notebook))
     for cell in copy["cells"]:
         tags = _tags(cell)
+        if "answer" in tags and cell["cell_type"] == "markdown":
+            cell["source"] = ANSWER_PLACEHOLDER
         if cell["cell_type"] != "code" or not tags & {"solution", "check"}:
             continue
         if "solution" in tags:
             cell["source"] = strip_solution(_source(cell))
         cell["outputs"], cell["execution_count"] = [], None
+    return copy
+
+
+def nbgrader_metadata(notebook: dict, name: str) -> dict:
+    """A copy of ``notebook`` with nbgrader's cell metadata on the tagged cells (``name``: the
+    notebook's stem, for unique grade ids): solution cells are solutions, check cells are locked
+    autograded tests with their points, answer cells are hand-graded solutions, exercise and
+    question cells are locked; other cells get no nbgrader metadata."""
+    copy = json.loads(json.dumps(notebook))
+    counts: dict[str, int] = {}
+    for cell in copy["cells"]:
+        tags = _tags(cell)
+        kind = next((k for k in ("solution", "check", "answer", "exercise", "question") if k in tags), None)
+        cell.setdefault("metadata", {}).pop("nbgrader", None)
+        if kind is None:
+            continue
+        counts[kind] = counts.get(kind, 0) + 1
+        meta = {"grade_id": f"{name}-{kind}-{counts[kind]}", "schema_version": NBGRADER_SCHEMA, "task": False,
+                "solution": kind in ("solution", "answer"), "grade": kind in ("check", "answer"),
+                "locked": kind in ("check", "exercise", "question")}
+        if meta["grade"]:
+            meta["points"] = points(cell)
+        cell["metadata"]["nbgrader"] = meta
     return copy
 
 
@@ -82,55 +143,182 @@ def convention_problems(notebook: dict) -> list[str]:
     first = _source(cells[0]) if cells else ""
     if not cells or cells[0]["cell_type"] != "markdown" or not re.search(r"learning goals", first, re.I):
         problems.append("first cell must be markdown with 'Learning goals'")
+    if cells and "paper_map.md" not in first:
+        problems.append("the header must link docs/paper_map.md (where the course departs from the paper)")
     kinds = [_tags(c) for c in cells]
-    if not any("exercise" in t for t in kinds):
-        problems.append("no cell tagged 'exercise'")
-    solutions = [c for c, t in zip(cells, kinds) if "solution" in t]
+    exercises = [i for i, t in enumerate(kinds) if "exercise" in t]
+    if len(exercises) < 2:
+        problems.append(f"{len(exercises)} cell(s) tagged 'exercise'; expected at least 2")
+    solutions = [i for i, t in enumerate(kinds) if "solution" in t]
     if not solutions:
         problems.append("no cell tagged 'solution'")
-    for cell in solutions:
-        if BEGIN not in _source(cell):
-            problems.append(f"solution cell without '{BEGIN}': {_source(cell)[:40]!r}")
-    if not any("check" in t and "assert" in _source(c) for c, t in zip(cells, kinds)):
-        problems.append("no cell tagged 'check' with an assert")
+    for i in solutions:
+        if BEGIN not in _source(cells[i]):
+            problems.append(f"solution cell without '{BEGIN}': {_source(cells[i])[:40]!r}")
+        if not any("check" in kinds[j] for j in range(i + 1, min(i + 3, len(cells)))):
+            problems.append(f"solution cell {i} is not followed by a cell tagged 'check'")
+    if solutions and max(solution_lines(_source(cells[i])) for i in solutions) < SUBSTANTIAL_LINES:
+        problems.append(f"no exercise asks for {SUBSTANTIAL_LINES} or more lines of code")
+    if not any("check" in t and "exercises.check_" in _source(c) for c, t in zip(cells, kinds)):
+        problems.append("no cell tagged 'check' calling smlib.exercises")
+    questions = [i for i, t in enumerate(kinds) if "question" in t]
+    if not questions:
+        problems.append("no open question (a markdown cell tagged 'question')")
+    for i in questions:
+        if i + 1 >= len(cells) or "answer" not in kinds[i + 1]:
+            problems.append(f"question cell {i} is not followed by a cell tagged 'answer'")
     return problems
+
+
+# ----------------------------------------------------------------------------------------------
+# Narration that cannot drift: every number in the text is backed by an output or a results file
+# ----------------------------------------------------------------------------------------------
+
+_NUMBER = re.compile(r"(?<![\w.])(\d+(?:\.\d+)?)(?![\w.]*\d)")
+_STRIP = [re.compile(p, re.S) for p in (r"```.*?```", r"\$\$.*?\$\$", r"\$[^$\n]*\$", r"`[^`\n]*`", r"\]\([^)]*\)",
+                                        r"<[^>]*>", r"\b\d{2}_[a-z_]+\b", r"https?://\S+")]
+#: Words that mark a sentence as quoting the paper (or another publication): its numbers are exempt.
+PAPER_WORDS = re.compile(r"\b(paper|Table \d|Tables \d|et al\.|Eq\.|Eqs\.|section \d|Sec\.)", re.I)
+
+
+def _numbers(text: str) -> list[tuple[str, float]]:
+    return [(m.group(1), float(m.group(1))) for m in _NUMBER.finditer(text)]
+
+
+def _output_text(notebook: dict) -> str:
+    parts = []
+    for cell in notebook.get("cells", []):
+        for output in cell.get("outputs", []):
+            if "text" in output:
+                parts.append("".join(output["text"]) if isinstance(output["text"], list) else output["text"])
+            for key in ("text/plain", "text/markdown", "text/html"):
+                value = output.get("data", {}).get(key)
+                if value:
+                    parts.append("".join(value) if isinstance(value, list) else value)
+    return "\n".join(parts)
+
+
+def _backed(token: str, value: float, known: list[float]) -> bool:
+    decimals = len(token.split(".")[1]) if "." in token else 0
+    tolerance = 0.5 * 10 ** -decimals + 1e-9
+    return any(abs(v - value) <= tolerance or abs(100 * v - value) <= tolerance for v in known)
+
+
+def unbacked_numbers(notebook: dict, results_text: str = "") -> list[str]:
+    """Measured-looking numbers in the notebook's markdown that neither its outputs nor ``results_text``
+    contain (to the number's own precision; a percentage may come from a fraction).
+
+    Checked: decimals and integers of three or more digits. Exempt: numbers in code spans or
+    LaTeX, in links, years, and any number in a sentence (or table row) that quotes the paper or
+    another publication (``PAPER_WORDS``). Method constants belong in code spans, e.g. `0.02`.
+    """
+    known = [v for _, v in _numbers(_output_text(notebook) + "\n" + results_text)]
+    problems = []
+    for index, cell in enumerate(notebook.get("cells", [])):
+        if cell["cell_type"] != "markdown" or "answer" in _tags(cell):
+            continue
+        text = _source(cell)
+        for pattern in _STRIP:
+            text = pattern.sub(" ", text)
+        for sentence in re.split(r"(?<=[.!?])\s+|\n", text):
+            if PAPER_WORDS.search(sentence):
+                continue
+            for token, value in _numbers(sentence):
+                if "." not in token and (value < 100 or 1900 <= value <= 2100):
+                    continue
+                if not _backed(token, value, known):
+                    problems.append(f"cell {index}: {token} in {sentence.strip()[:90]!r}")
+    return problems
+
+
+def _notebooks(src: Path) -> list[Path]:
+    paths = [src] if src.is_file() else sorted(src.glob("*.ipynb"))
+    if not paths:
+        raise FileNotFoundError(f"{src}: no .ipynb notebooks found")
+    return paths
+
+
+def _read(path: Path) -> dict:
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def _write(path: Path, notebook: dict) -> Path:
+    return atomic_write_text(path, json.dumps(notebook, indent=1, ensure_ascii=False) + "\n")
+
+
+def results_text(repo: Path) -> str:
+    """The committed ``results/`` files of a checkout (JSON and CSV), as one text."""
+    folder = Path(repo) / "results"
+    return "\n".join(p.read_text() for p in sorted(folder.glob("*")) if p.suffix in (".json", ".csv"))
 
 
 def write_student_copies(src: Path, out: Path) -> list[Path]:
     """Write a student copy of every ``*.ipynb`` in ``src`` (or of the file ``src``) to ``out``."""
-    paths = [src] if src.is_file() else sorted(src.glob("*.ipynb"))
-    if not paths:
-        raise FileNotFoundError(f"{src}: no .ipynb notebooks found")
-    out.mkdir(parents=True, exist_ok=True)
     written = []
-    for path in paths:
-        notebook = json.loads(path.read_text(encoding="utf-8"))
+    for path in _notebooks(src):
         try:
-            student = student_notebook(notebook)
+            student = student_notebook(_read(path))
         except ValueError as error:
             raise ValueError(f"{path}: {error}") from None
-        target = out / path.name
-        target.write_text(json.dumps(student, indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
-        written.append(target)
+        written.append(_write(Path(out) / path.name, student))
     return written
+
+
+def mark(src: Path) -> list[Path]:
+    """Write the nbgrader metadata into every notebook of ``src`` in place (``nbgrader_metadata``)."""
+    return [_write(path, nbgrader_metadata(_read(path), path.stem)) for path in _notebooks(src)]
+
+
+def points_table(src: Path) -> dict[str, dict[str, float]]:
+    """Per notebook: exercises, autograded points, hand-graded points."""
+    table = {}
+    for path in _notebooks(src):
+        cells = _read(path)["cells"]
+        table[path.stem] = {
+            "exercises": sum("exercise" in _tags(c) for c in cells),
+            "questions": sum("question" in _tags(c) for c in cells),
+            "autograded": sum(points(c) for c in cells if "check" in _tags(c)),
+            "by_hand": sum(points(c) for c in cells if "answer" in _tags(c)),
+        }
+    return table
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m smlib.course", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    student = sub.add_parser("student", help="write student copies with solutions stubbed out")
+    student = sub.add_parser("student", help="write student copies with solutions and answers removed")
     student.add_argument("src", type=Path, help="a notebook or a folder of notebooks")
     student.add_argument("out", type=Path, help="folder for the student copies")
-    check = sub.add_parser("check", help="list notebooks that break the exercise convention")
-    check.add_argument("src", type=Path)
+    for name, text in (("check", "list notebooks that break the course convention"),
+                       ("numbers", "list numbers in the text that no output or results file backs"),
+                       ("mark", "write nbgrader metadata into the notebooks"),
+                       ("points", "print the exercises and points of each notebook")):
+        sub.add_parser(name, help=text).add_argument("src", type=Path)
     args = parser.parse_args(argv)
     if args.command == "student":
         for path in write_student_copies(args.src, args.out):
             print(path)
         return 0
+    if args.command == "mark":
+        for path in mark(args.src):
+            print(path)
+        return 0
+    if args.command == "points":
+        for name, row in points_table(args.src).items():
+            print(f"{name:40} {row['exercises']:3d} exercises {row['questions']:3d} questions "
+                  f"{row['autograded']:5.1f} autograded + {row['by_hand']:4.1f} by hand")
+        return 0
+    if args.command == "numbers":
+        results = results_text(Path(args.src).resolve().parent if Path(args.src).is_dir() else Path(args.src).resolve().parents[1])
+        bad = 0
+        for path in _notebooks(args.src):
+            for problem in unbacked_numbers(_read(path), results):
+                print(f"{path}: {problem}")
+                bad += 1
+        return 1 if bad else 0
     bad = 0
-    for path in [args.src] if args.src.is_file() else sorted(args.src.glob("*.ipynb")):
-        for problem in convention_problems(json.loads(path.read_text(encoding="utf-8"))):
+    for path in _notebooks(args.src):
+        for problem in convention_problems(_read(path)):
             print(f"{path}: {problem}")
             bad += 1
     return 1 if bad else 0

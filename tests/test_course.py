@@ -82,3 +82,107 @@ def test_cli_writes_student_copies(tmp_path):
     assert write_student_copies(src / "01_demo.ipynb", tmp_path / "one")[0].exists()
     with pytest.raises(FileNotFoundError, match="no .ipynb"):
         write_student_copies(tmp_path / "student" / "missing", tmp_path / "x")
+
+
+# ----------------------------------------------------------------------------------------------
+# The course as a teacher uses it: nbgrader, student copies, the real notebooks
+# ----------------------------------------------------------------------------------------------
+
+import os
+import shutil
+from pathlib import Path
+
+from smlib.course import ANSWER_PLACEHOLDER, nbgrader_metadata, points_table
+
+ROOT = Path(__file__).resolve().parent.parent
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+
+
+def _graded_demo() -> dict:
+    notebook = _notebook()
+    notebook["cells"][0]["source"] += " See [the paper map](../docs/paper_map.md)."
+    notebook["cells"][3]["metadata"]["tags"].append("points-2")
+    notebook["cells"] += [_cell("markdown", "Why does doubling twice quadruple?", ["question"]),
+                          _cell("markdown", "Because 2 x 2 = 4.", ["answer", "points-1"])]
+    notebook["metadata"] = {"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}}
+    for cell in notebook["cells"]:
+        if cell["cell_type"] == "code":
+            cell["outputs"], cell["execution_count"] = [], None
+    return notebook
+
+
+def test_nbgrader_metadata_marks_solutions_checks_and_answers():
+    marked = nbgrader_metadata(_graded_demo(), "demo")
+    meta = [cell["metadata"].get("nbgrader") for cell in marked["cells"]]
+    assert meta[0] is None  # the header is not part of the grading
+    assert meta[1]["locked"] and not meta[1]["grade"]  # the exercise text
+    assert meta[2]["solution"] and not meta[2]["grade"] and not meta[2]["locked"]
+    assert meta[3]["grade"] and meta[3]["locked"] and meta[3]["points"] == 2.0
+    assert meta[5]["solution"] and meta[5]["grade"] and meta[5]["points"] == 1.0
+    assert len({m["grade_id"] for m in meta if m}) == 5
+
+
+@pytest.mark.slow
+def test_nbgrader_generates_the_assignment_and_autogrades_it(tmp_path):
+    """nbgrader itself: the teachers' notebook scores full marks on its check, the released copy none."""
+    nbgrader = shutil.which("nbgrader") or pytest.skip("nbgrader is not installed (pip install '.[notebooks]')")
+    course = tmp_path / "course"
+    (course / "source" / "ps1").mkdir(parents=True)
+    (course / "source" / "ps1" / "demo.ipynb").write_text(json.dumps(nbgrader_metadata(_graded_demo(), "demo")))
+    (course / "nbgrader_config.py").write_text("c = get_config()\nc.CourseDirectory.root = '.'\n"
+                                               "c.CourseDirectory.course_id = 'smlib'\n")
+    run = lambda *args: subprocess.run([nbgrader, *args], cwd=course, capture_output=True, text=True, timeout=300)
+    done = run("generate_assignment", "ps1", "--force")
+    assert done.returncode == 0, done.stderr[-2000:]
+    released = json.loads((course / "release" / "ps1" / "demo.ipynb").read_text())
+    assert "return 2 * x" not in json.dumps(released)
+    for student, source in (("teacher", course / "source" / "ps1"), ("student", course / "release" / "ps1")):
+        (course / "submitted" / student / "ps1").mkdir(parents=True)
+        shutil.copy(source / "demo.ipynb", course / "submitted" / student / "ps1" / "demo.ipynb")
+    for args in (("autograde", "ps1", "--force"), ("export",)):
+        done = run(*args)
+        assert done.returncode == 0, done.stderr[-2000:]
+    rows = {line.split(",")[3]: line.split(",") for line in (course / "grades.csv").read_text().splitlines()[1:]}
+    assert float(rows["teacher"][7]) == 2.0 and float(rows["student"][7]) == 0.0  # raw score
+    assert float(rows["teacher"][10]) == 3.0  # max score: 2 autograded + 1 by hand
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_committed_notebooks_carry_the_nbgrader_metadata_mark_writes(path):
+    notebook = json.loads(path.read_text(encoding="utf-8"))
+    assert notebook == nbgrader_metadata(notebook, path.stem), "run `python -m smlib.course mark notebooks/`"
+
+
+def test_every_notebook_is_worth_points():
+    table = points_table(ROOT / "notebooks")
+    for name, row in table.items():
+        assert row["exercises"] >= 2 and row["autograded"] >= 2 and row["questions"] >= 1, (name, row)
+
+
+@pytest.mark.slow
+def test_student_copies_fail_only_in_solution_and_check_cells(tmp_path):
+    """Executed in fast mode, a student copy errors only where the student has work to do, and every
+    check after a solution errors there; every other cell runs (later cells use the library's version)."""
+    nbclient = pytest.importorskip("nbclient", reason="nbclient comes with the notebooks extra")
+    students = tmp_path / "student"
+    write_student_copies(ROOT / "notebooks", students)
+    for path in sorted(students.glob("*.ipynb")):
+        notebook = json.loads(path.read_text(encoding="utf-8"))
+        assert ANSWER_PLACEHOLDER in json.dumps(notebook) or "answer" not in json.dumps(notebook)
+        import nbformat
+
+        nb = nbformat.reads(json.dumps(notebook), as_version=4)
+        client = nbclient.NotebookClient(nb, timeout=600, allow_errors=True, kernel_name="python3",
+                                         resources={"metadata": {"path": str(ROOT / "notebooks")}})
+        client.execute()
+        for index, cell in enumerate(nb.cells):
+            if cell.cell_type != "code":
+                continue
+            tags = set(cell.metadata.get("tags", []))
+            failed = any(output.get("output_type") == "error" for output in cell.get("outputs", []))
+            if tags & {"solution", "check"}:
+                if "check" in tags and any("solution" in nb.cells[j].metadata.get("tags", [])
+                                           for j in range(max(0, index - 2), index)):
+                    assert failed, f"{path.name} cell {index}: a check after an unanswered solution passed"
+            else:
+                assert not failed, f"{path.name} cell {index} fails without the solutions: {cell.source[:200]!r}"
