@@ -44,9 +44,10 @@ from smlib.windows import (  # noqa: F401  (re-exported)
     make_windows, padded_windows, window_clips, window_slices,
 )
 from smlib.xia import (  # noqa: F401  (re-exported)
-    CONTENT_FULL_NAMES, CONTENT_OF_INDEX, CONTENTS, HOW_TO_GET_DATA, MOTION_NAMES, SPLIT_RULES, STYLES,
-    TEST_QUOTA, ClipName, choose_split_rule, content_index, content_label, ensure_xia, holdout_split,
-    list_clips, parse_clip_name, reference_split, style_index, style_label, validation_split,
+    CONTENT_FULL_NAMES, CONTENT_OF_INDEX, CONTENTS, HOW_TO_GET_DATA, LABELS_FILE, MOTION_NAMES, SPLIT_RULES,
+    STYLES, TEST_QUOTA, ClipName, canonical_names, choose_split_rule, content_index, content_label, ensure_xia,
+    holdout_split, list_clips, parse_clip_name, read_labels, reference_split, style_index, style_label,
+    validation_split,
 )
 
 #: Version of the prepared ``.npz`` layout; 3: windows know whether they are padded, and the
@@ -269,9 +270,18 @@ class PreparedData:
 
 
 def _input_files(src: Path) -> list[tuple[str, Any]]:
-    """``(file name, reader of its bytes)`` for the clips of a folder or zip, sorted by name."""
+    """``(file name, reader of its bytes)`` for the clips of a folder or zip, sorted by name.
+
+    In a folder with a ``labels.csv`` the names are the canonical Xia names of its labels
+    (``xia.canonical_names``), and ``labels.csv`` itself is one of the files (so relabelling
+    changes the data hash)."""
     if src.is_dir():
-        return [(p.name, p.read_bytes) for p in list_clips(src)]
+        paths = list_clips(src)
+        if (src / LABELS_FILE).is_file():
+            names = canonical_names(read_labels(src))
+            files = sorted((names[p.name], p.read_bytes) for p in paths)
+            return [(LABELS_FILE, (src / LABELS_FILE).read_bytes), *files]
+        return [(p.name, p.read_bytes) for p in paths]
     try:
         with zipfile.ZipFile(src) as archive:
             members = [m for m in archive.namelist() if is_clip_file(m)]
@@ -329,12 +339,17 @@ def _read_features(src: Path, progress: bool) -> tuple[list[str], list[np.ndarra
     digest = hashlib.sha256()
     names, clips = [], []
     files = _input_files(src)
+    original = {}
+    if src.is_dir() and (src / LABELS_FILE).is_file():
+        original = {canonical: name for name, canonical in canonical_names(read_labels(src)).items()}
     with tempfile.TemporaryDirectory() as scratch:
         for name, read in tqdm(files, desc=f"reading {src.name}", disable=not progress):
             content = read()
             _hash_file(digest, name, content)
+            if name == LABELS_FILE:
+                continue
             if src.is_dir():
-                clips.append(motion_to_features(read_bvh(src / name), downsample=4))
+                clips.append(motion_to_features(read_bvh(src / original.get(name, name)), downsample=4))
             else:  # the reader wants a file: unpack the zip member, blame the zip on error
                 path = Path(scratch) / name
                 path.write_bytes(content)

@@ -39,7 +39,6 @@ from smlib.features import motion_to_features
 from smlib.layout import CONTACT_CHANNELS, GROUND_CHANNELS, N_FEATURES, N_MOTION, YAW_CHANNEL
 from smlib.normalize import _wrap_angle
 from smlib.runs import Run
-from smlib.skeleton import JOINT_NAMES
 from smlib.xia import CONTENTS, STYLES, parse_clip_name, parse_labels
 
 METHODS = ("sdedit", "inversion")
@@ -66,10 +65,7 @@ def load_clip(clip: Any) -> tuple[np.ndarray, int | None, int | None]:
         except DataError:
             pass
         clip = read_bvh(path)
-    if isinstance(clip, Motion):
-        if tuple(clip.joint_names) != JOINT_NAMES:
-            raise DataError(f"the clip has {clip.n_joints} joints starting {list(clip.joint_names[:4])}; expected "
-                            f"the 31-joint CMU skeleton of the Xia data: {', '.join(JOINT_NAMES)}")
+    if isinstance(clip, Motion):  # motion_to_features names the joints expected on another skeleton
         step = max(1, round((1 / 30) / clip.frame_time))
         return motion_to_features(clip, downsample=step), style, content
     features = clip.detach().cpu().numpy() if isinstance(clip, torch.Tensor) else np.asarray(clip, np.float64)

@@ -81,9 +81,12 @@ def facing_directions(positions: np.ndarray, sigma: float = FACING_SIGMA) -> np.
 
 def _check_cmu(motion: Motion) -> None:
     if tuple(motion.joint_names) != skeleton.JOINT_NAMES:
+        names = list(motion.joint_names)
+        first = next((i for i, (a, b) in enumerate(zip(names, skeleton.JOINT_NAMES)) if a != b), min(len(names), 31))
+        found = f"joint {first} is {names[first]!r}" if first < len(names) else f"only {len(names)} joints"
         raise DataError(
-            f"motion_to_features needs the 31-joint CMU skeleton of the Xia data; got {motion.n_joints} "
-            f"joints starting {motion.joint_names[:3]} (expected {list(skeleton.JOINT_NAMES[:3])} ...)"
+            f"motion_to_features needs the 31-joint CMU skeleton of the Xia data ({found}); expected the joints "
+            f"{', '.join(skeleton.JOINT_NAMES)} in this order"
         )
     if motion.n_frames == 0:
         raise DataError("motion_to_features: the motion has no frames")

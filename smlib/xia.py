@@ -156,14 +156,75 @@ def parse_clip_name(path: str | os.PathLike) -> ClipName:
     return ClipName(style, index, CONTENT_OF_INDEX[index], take)
 
 
+#: A folder of your own clips names their labels in this file: ``file,style,content`` per line.
+LABELS_FILE = "labels.csv"
+
+
+def read_labels(folder: str | os.PathLike) -> dict[str, tuple[str, str]]:
+    """``{file name: (style, content)}`` from a folder's ``labels.csv`` (header ``file,style,content``).
+
+    Styles and contents must be among ``STYLES`` and ``CONTENTS`` (the model's labels); every
+    listed file must exist; DataError names the line at fault.
+    """
+    path = Path(folder) / LABELS_FILE
+    lines = path.read_text().splitlines()
+    if not lines or [c.strip() for c in lines[0].split(",")] != ["file", "style", "content"]:
+        raise DataError(f"{path}:1: expected the header 'file,style,content'")
+    labels: dict[str, tuple[str, str]] = {}
+    for number, line in enumerate(lines[1:], 2):
+        if not line.strip():
+            continue
+        cells = [c.strip() for c in line.split(",")]
+        if len(cells) != 3:
+            raise DataError(f"{path}:{number}: expected 3 comma-separated values (file,style,content), got {line!r}")
+        name, style, content = cells
+        if style not in STYLES:
+            raise DataError(f"{path}:{number}: unknown style {style!r}; expected one of {', '.join(STYLES)}")
+        if content not in CONTENTS:
+            raise DataError(f"{path}:{number}: unknown content {content!r}; expected one of {', '.join(CONTENTS)}")
+        if name in labels:
+            raise DataError(f"{path}:{number}: {name} is listed twice")
+        if not (Path(folder) / name).is_file():
+            raise DataError(f"{path}:{number}: {name}: no such file in {folder}")
+        labels[name] = (style, content)
+    if not labels:
+        raise DataError(f"{path}: no clips listed")
+    return labels
+
+
+def canonical_names(labels: dict[str, tuple[str, str]]) -> dict[str, str]:
+    """``{file name: style_fileIndex_take.bvh}`` for labelled clips, so that the splits treat them like
+    Xia files: the file index is the first of the content class (walk 1, run 13, ...), the take
+    counts the clips of one (style, content) in file-name order."""
+    first_index = {content: min(i for i, c in CONTENT_OF_INDEX.items() if c == content) for content in CONTENTS}
+    takes: Counter[tuple[str, str]] = Counter()
+    names = {}
+    for name in sorted(labels):
+        style, content = labels[name]
+        names[name] = f"{style}_{first_index[content]:02d}_{takes[(style, content)]:03d}.bvh"
+        takes[(style, content)] += 1
+    return names
+
+
 def list_clips(folder: str | os.PathLike) -> list[Path]:
-    """The clip files of a BVH folder in sorted order (``rest.bvh`` and hidden files skipped)."""
+    """The clip files of a BVH folder in sorted order (``rest.bvh`` and hidden files skipped).
+
+    Files are named ``style_contentIndex_take.bvh``, or any name when the folder has a
+    ``labels.csv`` (``read_labels``) that lists every clip.
+    """
     folder = Path(folder)
     if not folder.is_dir():
         raise DataError(f"{folder}: no such folder. {HOW_TO_GET_DATA}")
     paths = sorted(p for p in folder.glob("*.bvh") if is_clip_file(p.name))
     if not paths:
         raise DataError(f"{folder}: no .bvh files in this folder. {HOW_TO_GET_DATA}")
+    if (folder / LABELS_FILE).is_file():
+        labels = read_labels(folder)
+        unlisted = [p.name for p in paths if p.name not in labels]
+        if unlisted:
+            raise DataError(f"{folder / LABELS_FILE}: does not list {', '.join(unlisted[:5])}; "
+                            "expected a line file,style,content for every clip")
+        return paths
     for path in paths:
         parse_clip_name(path)
     return paths

@@ -212,3 +212,41 @@ def test_cli_prepare_prints_the_counts(small_folder, tmp_path, capsys):
     assert re.search(r"train\s+\d+\s+\d+", printed) and re.search(r"heldout\s+\d+\s+\d+", printed)
     assert D.PreparedData.load(out).counts()["heldout"]["clips"] == 4  # 2 walks, 1 run, 1 jump
 
+
+
+def test_your_own_clips_named_by_a_labels_csv(small_folder, tmp_path, capsys):
+    """Any file names, labelled by labels.csv: the same clips, features and split as the Xia names."""
+    from smlib.xia import parse_clip_name
+
+    folder = tmp_path / "my_clips"
+    folder.mkdir()
+    rows = ["file,style,content"]
+    for i, path in enumerate(sorted(small_folder.glob("*.bvh"))):
+        clip = parse_clip_name(path)
+        name = f"take{i:02d}_{clip.content}.bvh"
+        shutil.copy(path, folder / name)
+        rows.append(f"{name},{clip.style},{clip.content}")
+    (folder / "labels.csv").write_text("\n".join(rows) + "\n")
+    mine, xia = D.prepare(folder, progress=False), D.prepare(small_folder, progress=False)
+    assert mine.clip_names == xia.clip_names and mine.split_name == xia.split_name
+    assert np.array_equal(mine.train.windows, xia.train.windows)
+    assert mine.data_hash != xia.data_hash
+    (folder / "extra.bvh").write_bytes((small_folder / "angry_13_000.bvh").read_bytes())
+    with pytest.raises(DataError, match="does not list extra.bvh"):
+        D.prepare(folder, progress=False)
+    (folder / "extra.bvh").unlink()
+    (folder / "labels.csv").write_text("\n".join(rows[:3] + ["take99.bvh,angry,walk"]) + "\n")
+    with pytest.raises(DataError, match=r"labels.csv:4: take99.bvh: no such file"):
+        D.prepare(folder, progress=False)
+    (folder / "labels.csv").write_text("\n".join(rows[:2] + [rows[2].replace("angry", "happy")]) + "\n")
+    with pytest.raises(DataError, match=r"labels.csv:3: unknown style 'happy'"):
+        D.prepare(folder, progress=False)
+
+
+def test_a_clip_on_another_skeleton_names_the_joints_expected(small_folder, tmp_path):
+    text = (small_folder / "angry_13_000.bvh").read_text().replace("LeftUpLeg", "LeftThigh")
+    folder = tmp_path / "other"
+    folder.mkdir()
+    (folder / "angry_13_000.bvh").write_text(text)
+    with pytest.raises(DataError, match=r"joint 2 is 'LeftThigh'.*Hips, LHipJoint, LeftUpLeg"):
+        D.prepare(folder, progress=False)

@@ -1,4 +1,4 @@
-"""The README's quick-experiment snippet runs as written (fast mode shrinks its budgets)."""
+"""The README's quick start and quick-experiment snippet run as written."""
 
 import os
 import re
@@ -6,12 +6,20 @@ import subprocess
 import sys
 from pathlib import Path
 
-README = Path(__file__).resolve().parent.parent / "README.md"
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
 
 
 def _snippet() -> str:
     section = README.read_text(encoding="utf-8").split("## Quick experiments", 1)[1]
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+def _quick_start() -> list[str]:
+    section = README.read_text(encoding="utf-8").split("## Two commands", 1)[1].split("\n## ", 1)[0]
+    return re.findall(r"```bash\n(.*?)```", section, re.S)
 
 
 def test_quick_experiment_snippet_runs(bvh_dir, tmp_path):
@@ -23,3 +31,20 @@ def test_quick_experiment_snippet_runs(bvh_dir, tmp_path):
     assert "content_accuracy" in result.stdout
     assert (tmp_path / "proud_walk.bvh").stat().st_size > 1000
     assert (tmp_path / "runs" / "quick" / "checkpoint.pt").exists()
+
+
+def test_the_quick_start_is_two_commands():
+    setup, tests = _quick_start()
+    assert setup.strip().count("\n") == 0 and tests.strip() == "python -m pytest"
+
+
+@pytest.mark.slow
+def test_the_quick_start_runs_as_written(bvh_dir):
+    """The first command exactly as the README prints it, from the checkout (installs are no-ops here)."""
+    setup = _quick_start()[0].strip()
+    env = dict(os.environ, SMLIB_DATA=str(bvh_dir), SMLIB_FAST="1")
+    out = ROOT / "out" / "grid"
+    result = subprocess.run(["bash", "-c", setup], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert (ROOT / "data" / "xia.npz").is_file() and (out / "samples.gif").is_file()
+    assert len(list(out.glob("*.bvh"))) == 40  # 8 styles x the 5 trained contents
