@@ -38,6 +38,7 @@ from smlib.errors import DataError, SmlibError
 from smlib.features import motion_to_features
 from smlib.layout import CONTACT_CHANNELS, GROUND_CHANNELS, N_FEATURES, N_MOTION, YAW_CHANNEL
 from smlib.normalize import _wrap_angle
+from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run
 from smlib.xia import CONTENTS, STYLES, parse_clip_name, parse_labels
 
@@ -289,12 +290,13 @@ def path_root(path: np.ndarray, height: float) -> np.ndarray:
 @torch.no_grad()
 def follow_path(run: Run, path: Any, style: Any = "neutral", content: Any = "walk", *, n: int = 1,
                 sampling_steps: int = 50, root_guidance: float = 1.0, guidance: float = 0.0, seed: int = 0,
-                clip_x0: Any = DEFAULT_CLIP_X0) -> np.ndarray:
+                keep_path: bool = True, clip_x0: Any = DEFAULT_CLIP_X0) -> np.ndarray:
     """Clips ``[n, T, 132]`` of ``style`` and ``content`` walking ``path`` (see ``read_path``).
 
     The pose is generated from noise with ``RootGuidance`` towards the path's steps (so the legs
     keep pace with it); the result's ground path and facing are the path itself, its height the
-    model's. ``T`` is the path's length.
+    model's. ``T`` is the path's length. ``keep_path=False`` returns the root the model's head
+    gives instead (how closely the guidance steered it).
     """
     values = read_path(path)
     check_length(run, len(values), "the path")
@@ -308,7 +310,65 @@ def follow_path(run: Run, path: Any, style: Any = "neutral", content: Any = "wal
     result = run.diffusion.ddim_sample(model, x_T=x_T, sampling_steps=sampling_steps, clip_x0=clip_x0,
                                        style=torch.full((n,), style_id, device=device),
                                        content=torch.full((n,), content_id, device=device))
-    return with_root(run.decode(result), root)
+    return with_root(run.decode(result), root) if keep_path else run.decode(result)
+
+
+# ----------------------------------------------------------------------------------- joins
+#: Frames over which a join's correction fades out (``smooth_joins``; decision D16, on validation).
+JOIN_SPAN = 16
+
+
+def _fade(n: int, span: int, like: Tensor) -> Tensor:
+    """``1 - smoothstep(j / span)`` for ``j = 1..n``: 1 at the join, 0 from ``span`` frames on."""
+    u = (torch.arange(1, n + 1, dtype=like.dtype, device=like.device) / span).clamp(max=1)
+    return 1 - u * u * (3 - 2 * u)
+
+
+def smooth_joins(x: Tensor, frame_mask: Tensor, span: int = JOIN_SPAN) -> Tensor:
+    """Make a sample continuous where its known frames meet its generated ones: ``[B, D, T]``.
+
+    A replacement-inpainted sample copies the known frames exactly, but the model's frames next
+    to them start from a slightly different pose and speed, and the join shows as a jolt. At
+    each join the generated frames get an offset that fades out over ``min(span, gap + 1)``
+    frames: the difference between the known edge frame and the generated frames' backward
+    extrapolation (position), plus, growing with the distance, the difference of their steps
+    (velocity), so both agree at the join (the idea of inertialisation blending in games).
+    ``frame_mask [T]`` (or anything reshaping to it) is 1 on known frames, which stay as they are.
+    """
+    known = (frame_mask.reshape(-1) > 0.5).tolist()
+    out = x.clone()
+    T = len(known)
+    edges = [t for t in range(T - 1) if known[t] != known[t + 1]]
+    for t in edges:
+        if known[t]:  # known run ends at t, generated frames start at t + 1
+            first, direction = t + 1, 1
+        else:  # generated frames end at t, known run starts at t + 1
+            first, direction = t, -1
+        edge = first - direction
+        gap = 0
+        while 0 <= first + direction * gap < T and not known[first + direction * gap]:
+            gap += 1
+        frames = first + direction * torch.arange(gap, device=x.device)
+        g0 = x[..., first]
+        g1 = x[..., first + direction] if gap > 1 else g0
+        k0 = x[..., edge]
+        k1 = x[..., edge - direction] if 0 <= edge - direction < T and known[edge - direction] else k0
+        position = k0 - (2 * g0 - g1)
+        velocity = (k0 - k1) - (g1 - g0)
+        steps = torch.arange(1, gap + 1, dtype=x.dtype, device=x.device)
+        offset = (position[..., None] + velocity[..., None] * steps) * _fade(gap, min(span, gap + 1), x)
+        out[..., frames] += offset
+    return out
+
+
+def smooth_root_joins(root: np.ndarray, frame_mask: Any, span: int = JOIN_SPAN) -> np.ndarray:
+    """``smooth_joins`` for a root path ``[B, T, 4]`` (x, height, z, yaw; the yaw unwrapped first)."""
+    unwrapped = np.array(root, dtype=np.float64)
+    unwrapped[..., 3] = np.unwrap(unwrapped[..., 3], axis=-1)
+    smooth = smooth_joins(torch.from_numpy(unwrapped.transpose(0, 2, 1)), torch.as_tensor(frame_mask), span)
+    out = smooth.numpy().transpose(0, 2, 1)
+    out[..., 3] = _wrap_angle(out[..., 3])
+    return out
 
 
 # ----------------------------------------------------------------------------------- in-betweening
@@ -323,7 +383,8 @@ def _frame_mask(n_frames: int, keep_start: int, keep_end: int, like: Tensor) -> 
 def _join_roots(generated: np.ndarray, source: np.ndarray, keep_start: int, keep_end: int) -> np.ndarray:
     """The generated root ``[B, T, 4]`` between the kept frames, moved so it meets the source's root at
     both joins: the path is anchored at the last kept start frame, and what it misses at the
-    first kept end frame is spread linearly over the frames between."""
+    first kept end frame is spread over the frames between along a smoothstep (no jolt in speed
+    at either join)."""
     out = np.array(generated, dtype=np.float64)
     T = out.shape[1]
     a, b = keep_start - 1, T - keep_end  # the last kept frame before the gap, the first after it
@@ -335,7 +396,8 @@ def _join_roots(generated: np.ndarray, source: np.ndarray, keep_start: int, keep
         end = source[None, b]
         miss = end - (start + gap[:, -1])
         miss[..., 3] = _wrap_angle(miss[..., 3])
-        gap = gap + miss[:, None] * (np.arange(1, b - a + 1) / (b - a))[None, :, None]
+        u = np.arange(1, b - a + 1) / (b - a)
+        gap = gap + miss[:, None] * (u * u * (3 - 2 * u))[None, :, None]
     out[:, a + 1 : b + 1] = start[:, None] + gap
     out[..., 3] = _wrap_angle(out[..., 3])
     out[:, : keep_start] = source[None, :keep_start]
@@ -347,13 +409,15 @@ def _join_roots(generated: np.ndarray, source: np.ndarray, keep_start: int, keep
 @torch.no_grad()
 def inbetween(run: Run, clip: Any, keep_start: int, keep_end: int, style: Any = None, content: Any = None, *,
               n: int = 1, sampling_steps: int = 50, resample: int = 0, guidance: float = 0.0, seed: int = 0,
+              join_span: int = JOIN_SPAN, final_timestep: int = FINAL_TIMESTEP,
               clip_x0: Any = DEFAULT_CLIP_X0) -> np.ndarray:
     """Fill the frames between a clip's first ``keep_start`` and last ``keep_end`` frames: ``[n, T, 132]``.
 
     The kept frames are known to the sampler (``Inpainting`` over whole frames, RePaint's
     ``resample`` optional) and are the source's exactly in the result; the frames between are
-    generated in ``style`` (default the clip's own) and their root joins the source's at both
-    ends (``_join_roots``).
+    generated in ``style`` (default the clip's own), made continuous with the kept ones
+    (``smooth_joins`` over ``join_span`` frames), and their root joins the source's at both ends
+    (``_join_roots``). The chain ends at ``final_timestep`` like ``ddim_sample``'s (D15).
     """
     features, named_style, named_content = load_clip(clip)
     T = len(features)
@@ -373,11 +437,13 @@ def inbetween(run: Run, clip: Any, keep_start: int, keep_end: int, style: Any = 
     model = _model(run, guidance, None, 0.0)
     generator = torch.Generator(device=device).manual_seed(int(seed) + 1)
     result = run.diffusion.ddim_sample(model, x_T=x_T, sampling_steps=sampling_steps, clip_x0=clip_x0,
-                                       inpaint=inpaint, generator=generator,
+                                       inpaint=inpaint, generator=generator, final_timestep=final_timestep,
                                        style=torch.full((n,), style_id, device=device),
                                        content=torch.full((n,), content_id, device=device))
+    result.x0 = smooth_joins(result.x0, inpaint.mask, join_span)
     out = run.decode(result)
-    out[..., N_MOTION - 4:N_MOTION] = _join_roots(root_of(out), root_of(features), keep_start, keep_end)
+    root = _join_roots(root_of(out), root_of(features), keep_start, keep_end)
+    out[..., N_MOTION - 4:N_MOTION] = smooth_root_joins(root, inpaint.mask.cpu(), join_span)
     kept = np.r_[0:keep_start, T - keep_end:T]
     out[:, kept] = features[kept]
     return out
@@ -395,13 +461,14 @@ class LongClip:
 @torch.no_grad()
 def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int = 1, window: int = 64,
                   overlap: int = 16, sampling_steps: int = 50, resample: int = 0, seed: int = 0,
+                  join_span: int = JOIN_SPAN, final_timestep: int = FINAL_TIMESTEP,
                   clip_x0: Any = DEFAULT_CLIP_X0) -> LongClip:
     """Clips of any length by outpainting: ``window``-frame pieces, each one's first ``overlap``
     frames held to the previous piece's last (``Inpainting``), the root integrated across them.
 
     One window at a time keeps self-attention to the span it was trained near; the overlap
-    carries pose and velocity across each join, so there is no seam (measured by
-    ``evaluate.seam_jitter``).
+    carries pose and velocity across each join and ``smooth_joins`` removes what is left of the
+    jolt, so the seams do not show (``metrics.seam_jitter``; ``benchmarks/bench_editing.py``).
     """
     check_length(run, int(n_frames), "the clip")
     check_length(run, int(window), "the window")
@@ -425,13 +492,20 @@ def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int =
             known[..., :overlap] = previous.x0[..., -overlap:]
             inpaint = Inpainting(known, _frame_mask(length, overlap, 0, known), resample)
         result = run.diffusion.ddim_sample(run.model, x_T=x_T, sampling_steps=sampling_steps, clip_x0=clip_x0,
-                                           inpaint=inpaint, generator=generator, **cond)
+                                           inpaint=inpaint, generator=generator, final_timestep=final_timestep,
+                                           **cond)
+        if inpaint is not None:
+            result.x0 = smooth_joins(result.x0, inpaint.mask, join_span)
         raw = run.decode(result)
         if previous is None:
             pieces.append(raw)
             done = length
         else:
             joined = _continue_root(pieces, raw, overlap)
+            before = np.concatenate(pieces, axis=1)[:, -overlap:]
+            root = np.concatenate([root_of(before), root_of(joined)[:, overlap:]], axis=1)
+            known = np.r_[np.ones(overlap), np.zeros(length - overlap)]
+            joined[:, overlap:, N_MOTION - 4:N_MOTION] = smooth_root_joins(root, known, join_span)[:, overlap:]
             pieces.append(joined[:, overlap:])
             seams.append(done)
             done += length - overlap
@@ -441,13 +515,13 @@ def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int =
 
 
 def _continue_root(pieces: list[np.ndarray], raw: np.ndarray, overlap: int) -> np.ndarray:
-    """``raw``'s root moved and turned so its overlap frames land on the clip so far."""
+    """``raw``'s root moved and turned so its last overlap frame lands on the clip so far's last frame."""
     so_far = np.concatenate(pieces, axis=1)
-    anchor, start = root_of(so_far)[:, -overlap], root_of(raw)[:, 0]
+    anchor, start = root_of(so_far)[:, -1], root_of(raw)[:, overlap - 1]
     turn = _wrap_angle(anchor[:, 3] - start[:, 3])  # [n]
     out = np.array(raw)
     root = root_of(out).copy()
-    ground = root[..., [0, 2]] - start[:, None, [0, 2]]
+    ground = root[..., [0, 2]] - start[:, None, [0, 2]]  # relative to the anchored frame
     cos, sin = np.cos(turn)[:, None], np.sin(turn)[:, None]
     # turning the facing by `turn` (yaw = atan2(f_x, f_z)) turns world vectors the same way
     x = ground[..., 0] * cos + ground[..., 1] * sin

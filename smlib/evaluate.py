@@ -400,21 +400,28 @@ def _second_take(data: PreparedData, index: int) -> np.ndarray | None:
 def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | str | Path | None = None,
                       t0s: tuple[float, ...] = (0.1, 0.25, 0.5, 0.75), methods: tuple[str, ...] = ("sdedit", "inversion"),
                       split: str = "heldout", sampling_steps: int = 50, keep_root: bool = True,
-                      root_guidance: float = 0.0, seed: int = 0, say: Callable[[str], None] = print) -> dict[str, Any]:
+                      root_guidance: float = 0.0, guidance: float = 0.0, keep_contacts: bool = False,
+                      cleanup: bool = False, seed: int = 0, say: Callable[[str], None] = print) -> dict[str, Any]:
     """Style transfer of every ``split`` clip into all 8 styles, for every ``t0`` and method.
 
     For each result, next to its source: the target-style and content accuracy of the project's
     classifiers (``clip_predictions``), the F1 of its foot-contact frames (found from its joint
     positions by the data's rule) against the source's, the mean distance of its ground path to
     the source's, and its pose distance to the source (``metrics.pose_distance``) with, where the
-    data has a second take of the same motion, that distance divided by the two real takes'.
-    Returns ``rows`` (one per method and t0, means over clips and styles, and the same for the
+    data has a second take of the same motion, that distance divided by the two real takes'; and
+    its foot skating (``metrics.foot_skating``) next to the source's. ``guidance``, ``keep_root``,
+    ``root_guidance`` and ``keep_contacts`` are ``editing.transfer``'s; with ``cleanup`` the
+    contacts and skating are those of the result after ``postprocess.remove_foot_skating`` (what an
+    animator exports), the pose distance that of the network's output.
+    Returns the classifiers' accuracy on the real source clips (``*_accuracy_real``, the ceiling),
+    ``rows`` (one per method and t0, means over clips and styles, and the same for the
     results whose style is the source's own: ``same_*``) and ``clips`` (every result). Taught in
     notebooks/06, section 9.
     """
     from smlib.editing import transfer
     from smlib.features import foot_contacts
     from smlib.metrics import contact_f1, pose_distance, root_path_error
+    from smlib.postprocess import remove_foot_skating
     from smlib.xia import STYLES
 
     check_data(run, data)
@@ -422,6 +429,7 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
     indices = np.flatnonzero(data.clip_split == split)
     if not len(indices):
         raise EvaluationError(f"the data has no {split} clips")
+    real_content, real_style = clip_predictions(classifiers, [data.clips[i] for i in indices])
     records = []
     start = time.perf_counter()
     for index in indices:
@@ -431,13 +439,17 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
         style, content = int(data.clip_styles[index]), int(data.clip_contents[index])
         other = _second_take(data, index)
         takes = pose_distance(source, other) if other is not None else float("nan")
+        source_positions = joint_positions(source[None])[0]
+        source_skating = foot_skating(source_positions, foot_contacts(source_positions))
         for method in methods:
             for t0 in t0s:
                 out = transfer(run, source, "all", t0, method=method, content=content, source_style=style,
                                sampling_steps=sampling_steps, keep_root=keep_root, root_guidance=root_guidance,
-                               seed=seed)
+                               guidance=guidance, keep_contacts=keep_contacts, seed=seed)
                 predicted_content, predicted_style = clip_predictions(classifiers, list(out))
-                contacts = [foot_contacts(p) for p in joint_positions(out)]
+                positions = (np.stack([remove_foot_skating(clip).world_positions() for clip in out]) if cleanup
+                             else joint_positions(out))
+                contacts = [foot_contacts(p) for p in positions]
                 for target, result in enumerate(out):
                     distance = pose_distance(result, source)
                     records.append({
@@ -447,6 +459,8 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
                         "contact_f1": contact_f1(contacts[target], source[:, CONTACT_CHANNELS]),
                         "root_path_error": root_path_error(result, source), "pose_distance": distance,
                         "pose_distance_takes": takes, "pose_ratio": distance / takes if takes > 0 else float("nan"),
+                        "foot_skating": foot_skating(positions[target], contacts[target]),
+                        "foot_skating_source": source_skating,
                     })
     rows = []
     for method in methods:
@@ -457,23 +471,31 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
             for prefix, group in (("", mine), ("same_", same)):
                 for key, value in (("style_accuracy", "style_correct"), ("content_accuracy", "content_correct"),
                                    ("contact_f1", "contact_f1"), ("root_path_error", "root_path_error"),
-                                   ("pose_distance", "pose_distance"), ("pose_ratio", "pose_ratio")):
+                                   ("pose_distance", "pose_distance"), ("pose_ratio", "pose_ratio"),
+                                   ("foot_skating", "foot_skating"), ("foot_skating_source", "foot_skating_source")):
                     values = np.array([float(r[value]) for r in group])
                     row[prefix + key] = float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
             rows.append(row)
     return jsonable({"split": split, "sampling_steps": sampling_steps, "keep_root": keep_root,
-                     "root_guidance": root_guidance, "seconds": time.perf_counter() - start, "rows": rows,
+                     "root_guidance": root_guidance, "guidance": guidance, "keep_contacts": keep_contacts,
+                     "cleanup": cleanup,
+                     "style_accuracy_real": _accuracy(real_style, data.clip_styles[indices]),
+                     "content_accuracy_real": _accuracy(real_content, data.clip_contents[indices]),
+                     "seconds": time.perf_counter() - start, "rows": rows,
                      "clips": records})
 
 
 def format_transfer(result: dict[str, Any]) -> str:
     """The rows of ``evaluate_transfer`` as a text table."""
     keys = ("style_accuracy", "content_accuracy", "contact_f1", "root_path_error", "pose_distance", "pose_ratio",
-            "same_pose_distance", "same_pose_ratio")
+            "same_pose_distance", "same_pose_ratio", "foot_skating", "foot_skating_source")
     lines = [f"{'method':10} {'t0':>5} " + " ".join(f"{k:>18}" for k in keys)]
     for row in result["rows"]:
         cells = " ".join(f"{row[k]:18.3f}" if row.get(k) is not None else f"{'n/a':>18}" for k in keys)
         lines.append(f"{row['method']:10} {row['t0']:5.2f} {cells}")
+    if "style_accuracy_real" in result:
+        lines.append(f"the real source clips: style accuracy {result['style_accuracy_real']:.3f}, "
+                     f"content accuracy {result['content_accuracy_real']:.3f}")
     return "\n".join(lines)
 
 
@@ -537,6 +559,10 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                              "--t0 and method (target style, content, contact F1, root path error, pose distance)")
     parser.add_argument("--t0", type=float, nargs="+", default=[0.1, 0.25, 0.5, 0.75], help="transfer noise levels")
     parser.add_argument("--root-guidance", type=float, default=0.0, help="transfer: RootGuidance scale (0: off)")
+    parser.add_argument("--guidance", type=float, default=0.0, help="transfer: classifier-free style guidance scale")
+    parser.add_argument("--keep-contacts", action="store_true", help="transfer: give results the source's contacts")
+    parser.add_argument("--cleanup", action="store_true",
+                        help="transfer: measure contacts and skating after the foot clean-up")
 
 
 def cli_main(args: argparse.Namespace) -> int:
@@ -550,7 +576,8 @@ def cli_main(args: argparse.Namespace) -> int:
     steps = budget(50, 10) if args.sampling_steps is None else args.sampling_steps
     if args.transfer:
         result = evaluate_transfer(run, data, args.classifiers, t0s=tuple(args.t0), split=args.split,
-                                   sampling_steps=steps, root_guidance=args.root_guidance, seed=args.seed)
+                                   sampling_steps=steps, root_guidance=args.root_guidance, guidance=args.guidance,
+                                   keep_contacts=args.keep_contacts, cleanup=args.cleanup, seed=args.seed)
         atomic_write_json(args.out, result)
         print(format_transfer(result))
         print(f"wrote {args.out}")
