@@ -399,3 +399,170 @@ def filmstrip(
         fig.suptitle(title)
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.85 if title else 0.92, wspace=0)
     return fig
+
+
+# ------------------------------------------------------------------------------ the network
+_ARCH_COLORS = {"io": "#eeeeee", "down": "#d6eaf8", "up": "#d5f5e3", "middle": "#fdebd0", "head": "#fadbd8",
+                "cond": "#f9e79f", "filter": "#e8daef", "edm": "#fdfefe"}
+
+
+def plot_architecture(cfg: Any, ax: Any = None) -> Figure:
+    """A diagram of the denoiser that ``smlib.models.Denoiser(cfg)`` builds, every path drawn.
+
+    The input ``x_t [C, T]`` (scaled by ``c_in`` under EDM preconditioning), the stem, each U-Net
+    level with its width and length (``[channels, frames]`` for ``cfg.window`` frames), the
+    strided convolutions down and nearest-neighbour upsampling up, the concatenated skip
+    connections, self-attention where ``cfg`` puts it, the conditioning vector from the step and
+    the labels (FiLM in every residual block, and the taps of the per-channel filter skip), the
+    prediction head with the filter added and, under EDM, ``c_skip x_t + c_out F``, and the root
+    (with root velocity) and contact heads when ``cfg.multitask``. Returns the figure (``ax``'s,
+    when given). Taught in notebooks/03, section 2.
+    """
+    from matplotlib.patches import FancyBboxPatch
+
+    from smlib.diffusion import Diffusion
+    from smlib.layout import N_CONTACT, N_ROOT
+    from smlib.models import Denoiser, count_parameters
+
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(15, 6.6))
+        fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=0.95)
+    fig = ax.figure
+    levels = len(cfg.width_mult)
+    widths = [cfg.width * m for m in cfg.width_mult]
+    frames = -(-cfg.window // cfg.time_multiple) * cfg.time_multiple  # padded to a multiple internally
+    lengths = [frames // 2**i for i in range(levels)]
+    edm = cfg.preconditioning != "none"
+    gold, purple = "#b7950b", "#8e44ad"
+
+    def box(x: float, y: float, text: str, kind: str, w: float = 2.2, h: float = 0.72, film: bool = False) -> None:
+        ax.add_patch(FancyBboxPatch((x - w / 2, y - h / 2), w, h, boxstyle="round,pad=0.03",
+                                    fc=_ARCH_COLORS[kind], ec="0.35", lw=0.8))
+        ax.text(x, y, text, ha="center", va="center", fontsize=7.5)
+        if film:
+            ax.text(x - w / 2, y - h / 2 - 0.06, "FiLM", ha="left", va="top", fontsize=6.5, color=gold,
+                    fontweight="bold")
+
+    def arrow(a: tuple[float, float], b: tuple[float, float], color: str = "0.3", style: str = "-",
+              label: str | None = None, lw: float = 1.0, **text: Any) -> None:
+        ax.annotate("", xy=b, xytext=a, arrowprops=dict(arrowstyle="->", color=color, lw=lw, ls=style,
+                                                        shrinkA=0, shrinkB=0))
+        if label:
+            ax.text((a[0] + b[0]) / 2, (a[1] + b[1]) / 2, label, fontsize=7, color=color,
+                    **{"ha": "center", "va": "bottom", **text})
+
+    def line(points: list[tuple[float, float]], color: str, style: str = "-") -> None:
+        xs, ys = zip(*points)
+        ax.plot(xs, ys, color=color, lw=1.0, ls=style)
+
+    top, dy = 7.7, 1.45
+    level_y = [top - 1.55 - dy * i for i in range(levels)]
+    enc_x = [4.8 + 1.7 * i for i in range(levels)]
+    dec_x = [15.2 - 1.7 * i for i in range(levels)]
+    mid_x, mid_y = (enc_x[-1] + dec_x[-1]) / 2, level_y[-1] - dy
+
+    # input, c_in, stem
+    box(0.9, top, f"x_t\n[{cfg.n_channels}, {cfg.window}]", "io", w=1.3)
+    x_in = 0.9
+    if edm:
+        box(2.5, top, "x c_in\n(EDM)", "edm", w=1.2)
+        arrow((1.55, top), (1.9, top))
+        x_in = 2.5
+    box(enc_x[0], top, f"stem: conv3\n{cfg.n_channels} -> {widths[0]} channels", "io")
+    arrow((x_in + 0.6, top), (enc_x[0] - 1.1, top))
+    arrow((enc_x[0], top - 0.36), (enc_x[0], level_y[0] + 0.36))
+
+    # encoder, middle, decoder
+    blocks = f"{cfg.blocks_per_level}x ResBlock"
+    for i in range(levels):
+        attention = "\n+ self-attention" if i in cfg.attention_levels else ""
+        h = 0.95 if attention else 0.72
+        box(enc_x[i], level_y[i], f"level {i}: {blocks}{attention}\n[{widths[i]}, {lengths[i]}]", "down", h=h,
+            film=True)
+        box(dec_x[i], level_y[i], f"level {i}: concat skip,\n{blocks}{attention} [{widths[i]}, {lengths[i]}]",
+            "up", h=h, film=True)
+        arrow((enc_x[i] + 1.1, level_y[i] + 0.1), (dec_x[i] - 1.1, level_y[i] + 0.1), color="#7f8c8d",
+              style="--", label="skip (concat)" if i == 0 else "skip")
+        if i + 1 < levels:
+            arrow((enc_x[i], level_y[i] - h / 2), (enc_x[i + 1], level_y[i + 1] + 0.36),
+                  label="conv, stride 2 ", ha="right", va="center")
+            arrow((dec_x[i + 1], level_y[i + 1] + 0.36), (dec_x[i], level_y[i] - h / 2),
+                  label=" nearest x2", ha="left", va="center")
+    middle = "ResBlock, self-attention, ResBlock" if cfg.mid_attention else "ResBlock, ResBlock"
+    box(mid_x, mid_y, f"middle: {middle}\n[{widths[-1]}, {lengths[-1]}]", "middle", w=3.9, film=True)
+    arrow((enc_x[-1], level_y[-1] - 0.36), (mid_x - 1.2, mid_y + 0.36), label="conv, stride 2 " if levels > 1 else None,
+          ha="right", va="center")
+    arrow((mid_x + 1.2, mid_y + 0.36), (dec_x[-1], level_y[-1] - 0.36))
+
+    # the trunk's output and the prediction path
+    head_x, plus_x, out_x = 17.8, 19.35, 20.9
+    box(dec_x[0], top, f"GroupNorm, SiLU\nh [{widths[0]}, {cfg.window}]", "up", w=2.0)
+    arrow((dec_x[0], level_y[0] + 0.36), (dec_x[0], top - 0.36))
+    box(head_x, top, f"prediction head\nconv3 -> {cfg.n_channels}", "head", w=2.0)
+    arrow((dec_x[0] + 1.0, top), (head_x - 1.0, top))
+    final = "x0-hat =\nc_skip x_t + c_out F" if edm else f"{cfg.prediction}-hat\n[{cfg.n_channels}, {cfg.window}]"
+    node = head_x + 1.0
+    if cfg.skip_kernel:
+        ax.text(plus_x, top, "+", ha="center", va="center", fontsize=13, fontweight="bold")
+        arrow((head_x + 1.0, top), (plus_x - 0.2, top))
+        filter_y, filter_x = top + 1.05, mid_x
+        box(filter_x, filter_y, f"per-channel temporal filter of the input: {cfg.skip_kernel} taps per channel,\n"
+            "set by cond (a different filter for every step and label)", "filter", w=6.0)
+        line([(x_in, top + 0.36), (x_in, filter_y), (filter_x - 3.0, filter_y)], purple)
+        line([(filter_x + 3.0, filter_y), (plus_x, filter_y)], purple)
+        arrow((plus_x, filter_y), (plus_x, top + 0.22), color=purple)
+        node = plus_x + 0.2
+        if edm:
+            ax.text(plus_x, top - 0.25, "F", ha="center", va="top", fontsize=8, style="italic")
+    box(out_x, top, final, "edm" if edm else "io", w=2.2 if edm else 1.6)
+    arrow((node, top), (out_x - (1.1 if edm else 0.8), top))
+    if edm:  # c_skip x_t: the input itself, straight to the output
+        skip_y = top + 1.85
+        line([(0.9, top + 0.36), (0.9, skip_y), (out_x, skip_y)], "0.45", "-.")
+        arrow((out_x, skip_y), (out_x, top + 0.36), color="0.45", style="-.")
+        ax.text(mid_x, skip_y + 0.08, "c_skip x_t: the input goes straight to the estimate (EDM preconditioning)",
+                fontsize=7, color="0.35", ha="center", va="bottom")
+
+    # the other heads
+    if cfg.multitask:
+        root_y, contact_y = top - 1.55, top - 3.0
+        n_root = N_ROOT * (2 if cfg.root_velocity else 1)
+        branch = dec_x[0] + 1.35
+        for y, name, n in ((root_y, "root head", n_root), (contact_y, "contact head", N_CONTACT)):
+            box(head_x, y, f"{name}\nconv3, SiLU, conv3\n-> {n} channels", "head", w=2.0, h=0.95)
+            line([(dec_x[0] + 1.0, top - 0.2), (branch, top - 0.2), (branch, y)], "0.3")
+            arrow((branch, y), (head_x - 1.0, y))
+        up = 0.45 if cfg.root_velocity else 0.0
+        box(out_x + 0.3, root_y + up, f"root x, y, z, yaw [{N_ROOT}, {cfg.window}]", "io", w=3.2, h=0.5)
+        arrow((head_x + 1.0, root_y), (out_x - 1.3, root_y + up))
+        if cfg.root_velocity:
+            steps = "forward, up, left, turn" if cfg.root_frame == "local" else "x, y, z, yaw"
+            box(out_x + 0.3, root_y - 0.42, f"root velocity [{N_ROOT}, {cfg.window - 1}]\n"
+                f"{cfg.root_frame} steps: {steps}", "io", w=3.2, h=0.62)
+            arrow((head_x + 1.0, root_y), (out_x - 1.3, root_y - 0.42))
+        box(out_x + 0.3, contact_y, f"contact logits [{N_CONTACT}, {cfg.window}]", "io", w=3.2, h=0.5)
+        arrow((head_x + 1.0, contact_y), (out_x - 1.3, contact_y))
+
+    # the conditioning vector: FiLM in every residual block, and the filter's taps
+    cond_x, cond_y = 2.0, mid_y
+    box(cond_x, cond_y, f"t -> sin/cos ({cfg.time_dim}) -> MLP\n+ style embedding (null = {cfg.null_style})\n"
+        f"+ content embedding (null = {cfg.null_content})\n-> SiLU -> cond [{cfg.cond_dim}]", "cond", w=3.2, h=1.2)
+    arrow((cond_x + 1.6, cond_y), (mid_x - 1.95, mid_y), color=gold, lw=1.2,
+          label="cond: the scale and shift of\nevery block marked FiLM", va="bottom")
+    if cfg.skip_kernel:
+        taps_y = top + 1.05 + 0.22
+        line([(cond_x - 1.6, cond_y), (-0.3, cond_y), (-0.3, taps_y), (mid_x - 3.6, taps_y)], gold, ":")
+        arrow((mid_x - 3.6, taps_y), (mid_x - 3.0, taps_y), color=gold, style=":")
+        ax.text(-0.25, (cond_y + top) / 2, "cond -> the filter's taps", rotation=90, fontsize=7, color=gold,
+                ha="left", va="center")
+
+    try:
+        model = Denoiser(cfg, Diffusion() if edm else None)
+        title = f"Denoiser: {count_parameters(model):,} parameters"
+    except Exception:  # noqa: BLE001 - a diagram needs no weights
+        title = "Denoiser"
+    ax.set_title(f"{title}; boxes show [channels, frames] for a {cfg.window}-frame window", fontsize=10)
+    ax.set_xlim(-0.6, 23.4)
+    ax.set_ylim(min(mid_y, cond_y) - 0.75, top + 2.2)
+    ax.axis("off")
+    return fig

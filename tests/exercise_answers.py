@@ -106,15 +106,287 @@ register(exercises.check_snr_crossing,
 # notebooks/00
 # ----------------------------------------------------------------------------------------------
 
+import numpy as np  # noqa: E402
+
+
+def _windows(clip, *, first=-8, left_ceil=True, mode="symmetric", stop_at=24, flags=True):
+    out, padded, j = [], [], first
+    while True:
+        piece = clip[max(j, 0):j + 32]
+        missing = 32 - len(piece)
+        left = missing - missing // 2 if left_ceil else missing // 2
+        out.append(np.pad(piece, ((left, missing - left), (0, 0)), mode=mode))
+        padded.append(missing > 0 if flags else False)
+        j += 8
+        if len(clip) - j < stop_at:
+            return np.stack(out), np.array(padded)
+
+
+def _library_windows(clip):
+    from smlib.windows import make_windows, padded_windows
+
+    return make_windows(clip), padded_windows(len(clip))
+
+
+register(exercises.check_windows,
+         right=[(_windows,)],
+         wrong={"first window at j = 0": (lambda c: _windows(c, first=0),),
+                "floor of the missing frames on the left": (lambda c: _windows(c, left_ceil=False),),
+                "'reflect' padding (the edge frame not repeated)": (lambda c: _windows(c, mode="reflect"),),
+                "edge padding instead of a mirror": (lambda c: _windows(c, mode="edge"),),
+                "stops one window late (fewer than 16 frames left)": (lambda c: _windows(c, stop_at=16),),
+                "no window marked as padded": (lambda c: _windows(c, flags=False),)},
+         library=(_library_windows,))
+
+
+def _contacts(positions, *, joints=(4, 5, 9, 10), squared=True, first="copy", horizontal=False, forward=False):
+    feet = positions[:, list(joints)]
+    steps = np.diff(feet, axis=0)
+    if horizontal:
+        steps = steps[..., [0, 2]]
+    moved = (steps ** 2).sum(-1)
+    moved = moved if squared else np.sqrt(moved)
+    still = (moved < 0.05).astype(float)
+    if forward:  # frame t from the step t -> t + 1, the last frame copied
+        return np.concatenate([still, still[-1:]])
+    head = still[:1] if first == "copy" else np.zeros_like(still[:1])
+    return np.concatenate([head, still])
+
+
+register(exercises.check_contacts,
+         right=[(_contacts,)],
+         wrong={"distance instead of squared distance": (lambda p: _contacts(p, squared=False),),
+                "frame 0 never in contact": (lambda p: _contacts(p, first="zero"),),
+                "knees and ankles instead of ankles and toes": (lambda p: _contacts(p, joints=(3, 4, 8, 9)),),
+                "horizontal displacement only": (lambda p: _contacts(p, horizontal=True),),
+                "the step to the next frame (last frame copied)": (lambda p: _contacts(p, forward=True),)},
+         library=(lambda p: __import__("smlib.features", fromlist=["foot_contacts"]).foot_contacts(p),))
+
+
+def _quat_mul(a, b, *, dot_sign=-1.0, cross_sign=1.0, wxyz=True):
+    a, b = np.broadcast_arrays(a, b)
+    if not wxyz:  # treats the last component as w
+        a, b = np.roll(a, 1, -1), np.roll(b, 1, -1)
+    w1, v1, w2, v2 = a[..., :1], a[..., 1:], b[..., :1], b[..., 1:]
+    w = w1 * w2 + dot_sign * (v1 * v2).sum(-1, keepdims=True)
+    v = w1 * v2 + w2 * v1 + cross_sign * np.cross(v1, v2)
+    out = np.concatenate([w, v], -1)
+    return out if wxyz else np.roll(out, -1, -1)
+
+
+register(exercises.check_quat_mul,
+         right=[(_quat_mul,)],
+         wrong={"b a instead of a b (cross product reversed)": (lambda a, b: _quat_mul(a, b, cross_sign=-1.0),),
+                "+ v1 . v2 in the scalar part": (lambda a, b: _quat_mul(a, b, dot_sign=1.0),),
+                "no cross product": (lambda a, b: _quat_mul(a, b, cross_sign=0.0),),
+                "(x, y, z, w) order": (lambda a, b: _quat_mul(a, b, wxyz=False),)},
+         library=(lambda a, b: __import__("smlib.rotations", fromlist=["quat_mul"]).quat_mul(a, b),))
+
+
 
 # ----------------------------------------------------------------------------------------------
 # notebooks/02
 # ----------------------------------------------------------------------------------------------
 
 
+def _posterior(betas, *, prev_is_current=False, shift_start=False, variance_beta=False, sqrt_alpha=True):
+    alpha_bar = torch.cumprod(1 - betas, 0)
+    if prev_is_current:
+        previous = alpha_bar
+    elif shift_start:  # alpha_bar_{-1} taken as alpha_bar_0
+        previous = torch.cat([alpha_bar[:1], alpha_bar[:-1]])
+    else:
+        previous = torch.cat([torch.ones(1, dtype=betas.dtype), alpha_bar[:-1]])
+    alphas = 1 - betas
+    coef1 = betas * previous.sqrt() / (1 - alpha_bar)
+    coef2 = (1 - previous) * (alphas.sqrt() if sqrt_alpha else alphas) / (1 - alpha_bar)
+    variance = betas if variance_beta else betas * (1 - previous) / (1 - alpha_bar)
+    return coef1, coef2, variance
+
+
+def _library_posterior(betas):
+    from smlib.diffusion import Diffusion
+
+    d = Diffusion("linear", len(betas))
+    return d.posterior_mean_coef1, d.posterior_mean_coef2, d.posterior_variance
+
+
+register(exercises.check_posterior,
+         right=[(_posterior,)],
+         wrong={"alpha_bar_t where alpha_bar_{t-1} belongs": (lambda b: _posterior(b, prev_is_current=True),),
+                "alpha_bar_{-1} = alpha_bar_0 instead of 1": (lambda b: _posterior(b, shift_start=True),),
+                "variance beta_t (not the posterior's)": (lambda b: _posterior(b, variance_beta=True),),
+                "alpha_t without its square root in coef2": (lambda b: _posterior(b, sqrt_alpha=False),)},
+         library=(_library_posterior,))
+
+
+def _ddpm_sample(model, shape, betas, generator, *, sigma="sqrt_beta", last_noise=False, eq8_prev=False,
+                 own_rng=False):
+    betas = betas.double()
+    alphas = 1 - betas
+    alpha_bar = torch.cumprod(alphas, 0)
+    previous = torch.cat([torch.ones(1, dtype=torch.float64), alpha_bar[:-1]])
+    coef1 = betas * previous.sqrt() / (1 - alpha_bar)
+    coef2 = (1 - previous) * alphas.sqrt() / (1 - alpha_bar)
+    scale = {"sqrt_beta": betas.sqrt(), "beta": betas, "none": 0 * betas}[sigma]
+    draw = (lambda: torch.randn(shape, dtype=torch.float64)) if own_rng else \
+        (lambda: torch.randn(shape, generator=generator, dtype=torch.float64))
+    x = draw()
+    for t in range(len(betas) - 1, -1, -1):
+        eps = model(x, torch.full((shape[0],), t, dtype=torch.long))
+        level = previous[t] if eq8_prev else alpha_bar[t]
+        x0_hat = (x - (1 - level).sqrt() * eps) / level.sqrt()
+        if t == 0 and not last_noise:
+            return x0_hat
+        x = coef1[t] * x0_hat + coef2[t] * x + scale[t] * draw()
+    return x
+
+
+def _library_ddpm(model, shape, betas, generator):
+    from smlib.diffusion import Diffusion
+
+    return Diffusion("linear", len(betas)).ddpm_sample(model, shape, generator=generator, dtype=torch.float64,
+                                                       clip_x0=None).x0
+
+
+register(exercises.check_ddpm_sample,
+         right=[(_ddpm_sample,)],
+         wrong={"noise scale beta_t instead of sqrt(beta_t)": (lambda *a: _ddpm_sample(*a, sigma="beta"),),
+                "no noise at all (the posterior means only)": (lambda *a: _ddpm_sample(*a, sigma="none"),),
+                "noise added after the last step too": (lambda *a: _ddpm_sample(*a, last_noise=True),),
+                "Eq. 8 with alpha_bar_{t-1}": (lambda *a: _ddpm_sample(*a, eq8_prev=True),),
+                "draws from the global RNG, not the generator": (lambda *a: _ddpm_sample(*a, own_rng=True),)},
+         library=(_library_ddpm,))
+
+
+def _guided(p_c, p_s, p_n, ws, wc, *, convention="course"):
+    if convention == "course":
+        return p_c + ws * (p_c - p_s) + wc * (p_c - p_n)
+    if convention == "from_unconditional":  # p_null + w (p_c - p_null), with w the course's scale
+        return p_s + ws * (p_c - p_s) + p_n + wc * (p_c - p_n) - p_c
+    if convention == "swapped_scales":
+        return p_c + wc * (p_c - p_s) + ws * (p_c - p_n)
+    if convention == "towards_null":
+        return p_c + ws * (p_s - p_c) + wc * (p_n - p_c)
+    raise ValueError(convention)
+
+
+def _library_guided(p_c, p_s, p_n, ws, wc):
+    from smlib.diffusion import ClassifierFreeGuidance
+
+    table = {0: p_c, 1: p_s, 2: p_n}
+
+    def model(x, t, style, content):
+        return table[0 if (style[0] == 0 and content[0] == 0) else 1 if style[0] == 1 else 2]
+
+    return ClassifierFreeGuidance(model, ws, wc, null_style=1, null_content=1)(
+        p_c, torch.zeros(len(p_c)), style=torch.zeros(len(p_c), dtype=torch.long),
+        content=torch.zeros(len(p_c), dtype=torch.long))
+
+
+register(exercises.check_guided,
+         right=[(_guided,)],
+         wrong={"extrapolates from the unconditional branch (p_null + w (p_c - p_null))":
+                    (lambda *a: _guided(*a, convention="from_unconditional"),),
+                "style and content scales swapped": (lambda *a: _guided(*a, convention="swapped_scales"),),
+                "towards the null branches (sign swapped)": (lambda *a: _guided(*a, convention="towards_null"),)},
+         library=(_library_guided,))
+
+
+
 # ----------------------------------------------------------------------------------------------
 # notebooks/03
 # ----------------------------------------------------------------------------------------------
+
+import torch.nn.functional as F  # noqa: E402
+from torch import nn  # noqa: E402
+
+
+def _resblock_class(*, one_plus=True, film_before_norm=False, zero_last=True, silu_first=True, shift_first=False):
+    class Block(nn.Module):
+        def __init__(self, c_in, c_out, cond_dim, groups):
+            super().__init__()
+            self.norm1 = nn.GroupNorm(groups, c_in)
+            self.conv1 = nn.Conv1d(c_in, c_out, 3, padding=1)
+            self.film = nn.Linear(cond_dim, 2 * c_out)
+            self.norm2 = nn.GroupNorm(groups, c_out)
+            self.conv2 = nn.Conv1d(c_out, c_out, 3, padding=1)
+            if zero_last:
+                nn.init.zeros_(self.conv2.weight)
+                nn.init.zeros_(self.conv2.bias)
+            self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+        def forward(self, x, cond):
+            h = self.norm1(x)
+            h = self.conv1(F.silu(h) if silu_first else h)
+            scale, shift = self.film(cond)[:, :, None].chunk(2, dim=1)
+            if shift_first:
+                scale, shift = shift, scale
+            gain = 1 + scale if one_plus else scale
+            h = self.norm2(h * gain + shift) if film_before_norm else self.norm2(h) * gain + shift
+            return self.skip(x) + self.conv2(F.silu(h))
+
+    return Block
+
+
+def _library_resblock(c_in, c_out, cond_dim, groups):
+    from smlib.models import ResBlock
+
+    return ResBlock(c_in, c_out, cond_dim, groups)
+
+
+register(exercises.check_resblock,
+         right=[(_resblock_class(),)],
+         wrong={"FiLM as h * scale + shift (no 1 +)": (_resblock_class(one_plus=False),),
+                "FiLM before the second norm (the norm undoes it)": (_resblock_class(film_before_norm=True),),
+                "the last conv not zero-initialised": (_resblock_class(zero_last=False),),
+                "no SiLU before the first conv": (_resblock_class(silu_first=False),),
+                "scale and shift swapped": (_resblock_class(shift_first=True),)},
+         library=(_library_resblock,))
+
+
+def _preconditioning(alpha_bar, sigma_data, *, sqrt_in=True, edm_skip=False, swap=False):
+    a, b, s = alpha_bar.sqrt(), (1 - alpha_bar).sqrt(), sigma_data
+    if swap:
+        a, b = b, a
+    c_in = (b**2 + a**2 * s**2).rsqrt() if sqrt_in else 1 / (b**2 + a**2 * s**2)
+    c_skip = s**2 * c_in**2 if edm_skip else a * s**2 * c_in**2
+    return c_skip, b * s * c_in, c_in
+
+
+def _library_preconditioning(alpha_bar, sigma_data):
+    from smlib.diffusion import Diffusion
+    from smlib.models import Denoiser, ModelConfig
+
+    model = Denoiser(ModelConfig(prediction="x0", preconditioning="edm", sigma_data=sigma_data), Diffusion())
+    return tuple(c.reshape(-1) for c in model.preconditioning(torch.arange(len(alpha_bar))))
+
+
+register(exercises.check_preconditioning,
+         right=[(_preconditioning,)],
+         wrong={"c_in without its square root": (lambda ab, s: _preconditioning(ab, s, sqrt_in=False),),
+                "EDM's c_skip on x_t / a, used on x_t": (lambda ab, s: _preconditioning(ab, s, edm_skip=True),),
+                "signal and noise scales swapped": (lambda ab, s: _preconditioning(ab, s, swap=True),)},
+         library=(_library_preconditioning,))
+
+
+def _embedding(t, dim, *, cos_first=False, linspace=False, interleave=False):
+    half = dim // 2
+    k = torch.linspace(0, 1, half) if linspace else torch.arange(half, dtype=torch.float32) / half
+    angles = t.float()[:, None] * (10000.0 ** -k)[None]
+    parts = [torch.cos(angles), torch.sin(angles)] if cos_first else [torch.sin(angles), torch.cos(angles)]
+    if interleave:
+        return torch.stack(parts, -1).reshape(len(t), dim)
+    return torch.cat(parts, 1)
+
+
+register(exercises.check_timestep_embedding,
+         right=[(_embedding,)],
+         wrong={"cosines first": (lambda t, d: _embedding(t, d, cos_first=True),),
+                "frequencies up to 10000^-1 (k / (half - 1))": (lambda t, d: _embedding(t, d, linspace=True),),
+                "sines and cosines interleaved": (lambda t, d: _embedding(t, d, interleave=True),)},
+         library=(lambda t, d: __import__("smlib.models", fromlist=["timestep_embedding"]).timestep_embedding(t, d),))
+
 
 
 # ----------------------------------------------------------------------------------------------

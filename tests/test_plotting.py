@@ -133,3 +133,31 @@ def test_jshtml_and_filmstrip(clip):
     fig_row = filmstrip(clip, n_frames=3, overlay=False)
     assert len(fig_row.axes) == 3
     plt.close("all")
+
+
+def test_plot_architecture_draws_every_path_of_the_config():
+    from smlib.models import ModelConfig
+    from smlib.plotting import plot_architecture
+    from smlib.recipe import TrainConfig
+
+    def texts(fig):
+        return " | ".join(t.get_text() for ax in fig.axes for t in ax.texts) + " | " + fig.axes[0].get_title()
+
+    cfg = TrainConfig.preset("cpu").model  # EDM + filter, local root steps
+    drawn = texts(plot_architecture(cfg))
+    for part in ("x c_in", "c_skip x_t + c_out F", "stem", "[32, 32]", "[64, 16]", "[128, 8]", "skip (concat)",
+                 "self-attention", "FiLM", f"{cfg.skip_kernel} taps per channel", "prediction head", "root head",
+                 "root velocity [4, 31]", "forward, up, left, turn", "contact logits [4, 32]", "1,381,884 parameters",
+                 "null = 8", "null = 6"):
+        assert part in drawn, part
+    plt.close("all")
+
+    plain = ModelConfig.preset("gpu", multitask=False, skip_kernel=0, mid_attention=False, attention_levels=(1,))
+    fig, ax = plt.subplots()
+    assert plot_architecture(plain, ax=ax) is fig
+    drawn = texts(fig)
+    assert "[128, 32]" in drawn and "[512, 8]" in drawn and "2x ResBlock" in drawn and "eps-hat" in drawn
+    assert "+ self-attention" in drawn and "middle: ResBlock, ResBlock" in drawn
+    for absent in ("root head", "contact head", "taps", "c_in", "c_skip"):
+        assert absent not in drawn, absent
+    plt.close("all")
