@@ -250,3 +250,21 @@ def test_a_clip_on_another_skeleton_names_the_joints_expected(small_folder, tmp_
     (folder / "angry_13_000.bvh").write_text(text)
     with pytest.raises(DataError, match=r"joint 2 is 'LeftThigh'.*Hips, LHipJoint, LeftUpLeg"):
         D.prepare(folder, progress=False)
+
+
+def test_the_normaliser_and_classifiers_see_only_training_windows(bvh_dir, tmp_path):
+    """Validation and held-out windows never shape the statistics a model or a judge is fit on."""
+    from smlib.classifiers import train_classifiers
+    from smlib.normalize import Normalizer
+
+    data = D.load_dataset(bvh_dir, validation=True, progress=False, cache_dir=tmp_path)
+    assert len(data.validation) > 0 and len(data.heldout) > 0
+    refit = Normalizer.fit(data.train.windows, data.normalizer.std_floor)
+    np.testing.assert_array_equal(refit.mean, data.normalizer.mean)
+    np.testing.assert_array_equal(refit.std, data.normalizer.std)
+    everything = Normalizer.fit(np.concatenate([data.train.windows, data.validation.windows,
+                                                data.heldout.windows]), data.normalizer.std_floor)
+    assert not np.allclose(everything.mean, data.normalizer.mean)
+    # the classifiers' own normaliser is the training windows' one
+    classifiers = train_classifiers(data, steps=2, seed=0)
+    np.testing.assert_array_equal(classifiers.normalizer.mean, data.normalizer.mean)

@@ -158,3 +158,50 @@ def test_generate_long_chains_windows_without_a_root_jump(run):
 def test_the_network_refuses_clips_it_cannot_take(run):
     with pytest.raises(SmlibError, match="has 3 frames; the network needs at least 4"):
         editing.check_length(run, 3)
+
+
+def _second_difference_at(x: torch.Tensor, t: int) -> float:
+    return float((x[..., t + 1] - 2 * x[..., t] + x[..., t - 1]).abs().max())
+
+
+def test_smooth_joins_removes_a_jolt_and_leaves_known_frames_alone():
+    T = 60
+    t = torch.arange(T, dtype=torch.float64)
+    smooth = torch.stack([torch.sin(t / 7), 0.05 * t])[None]  # [1, 2, T], a smooth "clip"
+    mask = torch.zeros(T)
+    mask[:10], mask[50:] = 1, 1
+    x = smooth.clone()
+    x[..., 10:50] += torch.tensor([0.4, -0.3], dtype=torch.float64)[:, None]  # generated frames jump
+    x[..., 10:50] += 0.02 * (t[10:50] - 10)  # ... and run at another speed
+    out = editing.smooth_joins(x, mask)
+    assert torch.equal(out[..., :10], x[..., :10]) and torch.equal(out[..., 50:], x[..., 50:])
+    for join in (10, 49):
+        assert _second_difference_at(x, join) > 0.1
+        assert _second_difference_at(out, join) < 2 * _second_difference_at(smooth, join) + 0.005
+    assert torch.allclose(out[..., 28:32], x[..., 28:32])  # beyond the span the frames are the model's
+
+
+def test_smooth_joins_fills_a_one_frame_gap_from_both_sides():
+    x = torch.zeros(1, 1, 9, dtype=torch.float64)
+    x[..., 4] = 1.0  # the only generated frame, far from its known neighbours
+    mask = torch.ones(9)
+    mask[4] = 0
+    out = editing.smooth_joins(x, mask)
+    assert abs(float(out[..., 4])) < 0.5
+
+
+def test_smooth_root_joins_unwraps_the_yaw():
+    T = 40
+    yaw = np.linspace(3.0, 3.4, T)  # crosses +pi
+    root = np.zeros((1, T, 4))
+    root[..., 3] = np.arctan2(np.sin(yaw), np.cos(yaw))
+    mask = np.r_[np.ones(10), np.zeros(T - 10)]
+    out = editing.smooth_root_joins(root, mask)
+    np.testing.assert_allclose(np.unwrap(out[0, :, 3]), yaw, atol=1e-9)
+
+
+def test_follow_path_can_return_the_root_heads_own_path(run, bvh_dir):
+    path = editing.read_path(bvh_dir / "old_01_000.bvh")
+    free = editing.follow_path(run, path, "proud", "walk", sampling_steps=4, keep_path=False)
+    assert free.shape == (1, len(path), 132)
+    assert not np.allclose(free[0, :, 124], path[:, 0])

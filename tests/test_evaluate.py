@@ -114,3 +114,38 @@ def test_cli_reports_a_missing_checkpoint(tmp_path: Path, capsys):
     assert main(["evaluate", "--checkpoint", str(tmp_path / "nothing"), "--out", str(tmp_path / "m.json")]) == 1
     assert "nothing" in capsys.readouterr().err and not (tmp_path / "m.json").exists()
 
+
+
+def test_evaluate_transfer_keeps_the_root_and_scores_every_clip_and_style(tiny_run: Path, xia: PreparedData,
+                                                                          classifiers: E.Classifiers):
+    run = T.load_run(tiny_run)
+    result = E.evaluate_transfer(run, xia, classifiers, t0s=(0.1,), methods=("sdedit",), sampling_steps=3,
+                                 say=lambda *a: None)
+    n_clips = int((xia.clip_split == "heldout").sum())
+    (row,) = result["rows"]
+    assert row["n"] == 8 * n_clips == len(result["clips"])
+    assert row["root_path_error"] == 0.0  # the source's path is kept exactly
+    assert 0 <= row["style_accuracy"] <= 1 and 0 <= row["contact_f1"] <= 1
+    assert sum(r["same_style"] for r in result["clips"]) == n_clips
+    assert np.isfinite(row["same_pose_ratio"]) and row["foot_skating_source"] > 0
+    assert 0 <= result["style_accuracy_real"] <= 1
+    cleaned = E.evaluate_transfer(run, xia, classifiers, t0s=(0.1,), methods=("sdedit",), sampling_steps=3,
+                                  keep_contacts=True, cleanup=True, say=lambda *a: None)
+    # the clean-up pins the feet where the source's were down: the footfalls follow the source
+    assert cleaned["rows"][0]["contact_f1"] > row["contact_f1"]
+    assert cleaned["rows"][0]["foot_skating"] < row["foot_skating"]
+    assert "the real source clips" in E.format_transfer(cleaned)
+
+
+def test_the_committed_headline_numbers_are_what_the_pretrained_model_gives(xia: PreparedData):
+    """results/pretrained_cpu_metrics.json is reproduced by evaluating the packaged model afresh."""
+    committed = json.loads((Path(__file__).resolve().parent.parent / "results" / "pretrained_cpu_metrics.json")
+                           .read_text())
+    run = T.load_run()
+    metrics = E.evaluate_model(run, xia, None, sampling_steps=committed["sampling_steps"], seed=committed["seed"],
+                               final_timestep=committed["final_timestep"], n_boot=10, say=lambda *a: None)
+    assert metrics["n_generated"] == committed["n_generated"] and metrics["data_hash"] == committed["data_hash"]
+    for key in ("fid", "style_fid", "jitter", "foot_skating", "nn_train_ratio", "quat_norm_abs_error", "root_speed"):
+        assert metrics[key] == pytest.approx(committed[key], rel=1e-3), key
+    for key in ("content_accuracy", "style_accuracy"):
+        assert metrics[key] == pytest.approx(committed[key], abs=0.02), key

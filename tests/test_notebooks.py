@@ -27,3 +27,47 @@ def test_notebook_convention_size_and_paths(path):
     student = student_notebook(notebook)
     assert BEGIN not in json.dumps(student)
     assert "NotImplementedError" in json.dumps(student)
+
+
+TAUGHT = re.compile(r"notebooks/(\d\d),\s+sections?\s+(\d+[a-z]?)(?:-(\d+))?")
+HEADING = re.compile(r"^#{2,3}\s+(\d+[a-z]?)[.\s]", re.M)
+
+
+def _sections(path: Path) -> dict[str, str]:
+    """Section number -> the text of its cells, from each ``## K.`` heading to the next."""
+    sections, current = {}, None
+    for cell in json.loads(path.read_text(encoding="utf-8"))["cells"]:
+        text = "".join(cell["source"])
+        match = HEADING.search(text) if cell["cell_type"] == "markdown" else None
+        if match:
+            current = match.group(1)
+        if current is not None:
+            sections[current] = sections.get(current, "") + "\n" + text
+    return sections
+
+
+def _taught_references():
+    import ast
+
+    package = Path(__file__).resolve().parent.parent / "smlib"
+    for module in sorted(package.glob("*.py")):
+        if module.name == "exercises.py":
+            continue
+        tree = ast.parse(module.read_text(encoding="utf-8"))
+        nodes = [(module.stem, tree)] + [(node.name, node) for node in ast.walk(tree)
+                                          if isinstance(node, (ast.FunctionDef, ast.ClassDef))]
+        for name, node in nodes:
+            doc = " ".join((ast.get_docstring(node) or "").split())
+            for match in TAUGHT.finditer(doc):
+                yield f"{module.stem}.{name}", match.group(1), match.group(2)
+
+
+@pytest.mark.parametrize("owner, notebook, section", list(_taught_references()),
+                         ids=lambda v: str(v))
+def test_taught_in_references_name_a_section_that_uses_the_function(owner, notebook, section):
+    """A docstring's "Taught in notebooks/NN, section K" points at a section that mentions it."""
+    (path,) = [p for p in NOTEBOOKS if p.name.startswith(notebook)]
+    sections = _sections(path)
+    assert section in sections, f"{owner}: {path.name} has no section {section} (has {sorted(sections)})"
+    name = owner.split(".")[-1]
+    assert name in sections[section], f"{owner}: section {section} of {path.name} does not mention {name}"
