@@ -204,15 +204,325 @@ def check_snr_crossing(crossing: Callable[[Any], int]) -> None:
 # notebooks/04
 # ----------------------------------------------------------------------------------------------
 
+#: Which switch of ``LossWeights`` turns each term of Eq. 12 on (None: always on), written out again.
+_TERM_SWITCHES = {"noise": None, "root": "use_root", "foot": "use_foot", "velocity": "use_physical",
+                  "acceleration": "use_physical", "foot_skate": "use_physical", "adversarial": "use_discriminator"}
+_TOTAL_LOSS = ("smlib.losses.total_loss", "smlib.losses.LossWeights.enabled", "smlib.losses.LossWeights.active_terms")
+
+
+def check_total_loss(total_loss: Callable[..., Any]) -> None:
+    """``total_loss(terms, weights)`` -> Eq. 12's scalar ``sum_i lambda_i L_i`` over the terms present in
+    ``terms`` (a dict of scalar tensors) that ``weights`` (a ``LossWeights``) switches on: noise always,
+    root by ``use_root``, foot by ``use_foot``, velocity, acceleration and foot_skate by ``use_physical``,
+    adversarial by ``use_discriminator``. Checked on random term values and lambdas under every ablation,
+    value and gradient."""
+    from smlib.losses import ABLATIONS, LossWeights
+
+    rng = np.random.default_rng(12)
+    names = list(_TERM_SWITCHES)
+    for ablation in ABLATIONS:
+        for trial in range(12):
+            lambdas = {name: float(rng.uniform(0.01, 40.0)) if rng.random() > 0.1 else 0.0 for name in names}
+            weights = LossWeights.ablation(ablation, **lambdas)
+            present = ["noise"] + [name for name in names[1:] if trial < 2 or rng.random() < 0.7]
+            values = {name: float(rng.uniform(0.05, 5.0)) for name in present}
+            terms = {name: torch.tensor(values[name], dtype=torch.float64, requires_grad=True) for name in present}
+            on = {name: _TERM_SWITCHES[name] is None or bool(getattr(weights, _TERM_SWITCHES[name])) for name in present}
+            expected = sum(lambdas[name] * values[name] for name in present if on[name])
+            what = f"total_loss under {ablation!r} with terms {present}"
+            got = _run(total_loss, _TOTAL_LOSS, terms, weights)
+            expect(isinstance(got, torch.Tensor), f"{what}: expected a scalar tensor, got {type(got).__name__}")
+            expect_close(got, np.float64(expected), what, atol=1e-9, rtol=1e-9)
+            if got.requires_grad:
+                got.backward()
+            elif any(on[name] and lambdas[name] > 0 for name in present):
+                raise ExerciseError(f"{what}: the total carries no gradient; keep it a tensor built from the terms")
+            for name in present:
+                grad = 0.0 if terms[name].grad is None else float(terms[name].grad)
+                wanted = lambdas[name] if on[name] else 0.0
+                expect(abs(grad - wanted) < 1e-9, f"{what}: d total / d {name} should be {wanted:.6g} "
+                                                  f"({'switched on' if on[name] else 'switched off'}), got {grad:.6g}")
+
+
+def _second_difference(x: np.ndarray) -> np.ndarray:
+    return x[..., 2:] - 2 * x[..., 1:-1] + x[..., :-2]
+
+
+def check_acceleration_loss(acceleration_loss: Callable[..., Any]) -> None:
+    """``acceleration_loss(x0_hat, target)`` -> Eq. 10 against the clip: the mean over every element of the
+    squared difference of the second differences over time of ``x0_hat`` and ``target`` (``[B, C, T]``);
+    ``target=None`` is Eq. 10 as printed (zero target). It must carry the gradient to ``x0_hat``."""
+    switched = ("smlib.losses.acceleration_loss", "smlib.losses.velocity_loss")
+    rng = np.random.default_rng(10)
+    for shape in ((2, 3, 10), (4, 5, 32), (1, 1, 3)):
+        x, y = rng.normal(size=shape), rng.normal(size=shape)
+        residual = _second_difference(x) - _second_difference(y)
+        gradient = np.zeros(shape)
+        for offset, coefficient in ((2, 1.0), (1, -2.0), (0, 1.0)):
+            gradient[..., offset:offset + shape[-1] - 2] += coefficient * residual
+        gradient *= 2 / residual.size
+        probe = torch.tensor(x, requires_grad=True)
+        got = _run(acceleration_loss, switched, probe, torch.tensor(y))
+        expect_close(got, np.mean(residual**2), f"acceleration_loss(x0_hat {shape}, target)", atol=1e-10, rtol=1e-9)
+        expect(isinstance(got, torch.Tensor) and got.requires_grad,
+               "acceleration_loss must return a tensor that keeps the gradient to x0_hat")
+        (grad,) = torch.autograd.grad(got, probe)
+        expect_close(grad, gradient, f"the gradient of acceleration_loss(x0_hat {shape}, target) to x0_hat", atol=1e-10)
+        zero = _run(acceleration_loss, switched, torch.tensor(x), None)
+        expect_close(zero, np.mean(_second_difference(x) ** 2), f"acceleration_loss(x0_hat {shape}, None)", atol=1e-10)
+    ramp = torch.arange(12.0, dtype=torch.float64).expand(2, 3, 12) * 0.7 + 3
+    steady = _run(acceleration_loss, switched, ramp, torch.zeros_like(ramp))
+    expect_close(steady, np.float64(0.0), "acceleration_loss of motion at constant velocity against a still clip",
+                 atol=1e-10)
+
+
+def check_foot_skate(foot_skate: Callable[..., Any]) -> None:
+    """``foot_skate(feet, contacts)`` -> the mean, over the steps (frame t-1 to t) where the clip has the
+    foot down at both frames, of the squared horizontal (x, z) step of that contact joint.
+    ``feet [B, T, 4, 3]`` world positions, ``contacts [B, 4, T]`` 0/1; no planted step: 0."""
+    switched = ("smlib.losses.foot_skate_loss", "smlib.postprocess.foot_skating")
+    rng = np.random.default_rng(4)
+    for B, T in ((2, 9), (3, 32), (1, 2)):
+        feet = rng.normal(size=(B, T, 4, 3)) * np.array([1.0, 3.0, 0.5])  # the height moves most
+        contacts = (rng.random((B, 4, T)) < 0.6).astype(np.float64)
+        total, count = 0.0, 0
+        for b in range(B):
+            for j in range(4):
+                for t in range(1, T):
+                    if contacts[b, j, t] == 1 and contacts[b, j, t - 1] == 1:
+                        dx = feet[b, t, j, 0] - feet[b, t - 1, j, 0]
+                        dz = feet[b, t, j, 2] - feet[b, t - 1, j, 2]
+                        total, count = total + dx * dx + dz * dz, count + 1
+        expected = total / count if count else 0.0
+        got = _run(foot_skate, switched, torch.tensor(feet), torch.tensor(contacts))
+        expect_close(got, np.float64(expected), f"foot_skate(feet [{B}, {T}, 4, 3], contacts)", atol=1e-10, rtol=1e-9)
+    lifted = _run(foot_skate, switched, torch.tensor(rng.normal(size=(1, 5, 4, 3))), torch.zeros(1, 4, 5, dtype=torch.float64))
+    expect_close(lifted, np.float64(0.0), "foot_skate with every foot in the air (no planted step)", atol=1e-12)
+
 
 # ----------------------------------------------------------------------------------------------
 # notebooks/05
 # ----------------------------------------------------------------------------------------------
 
 
+def check_ema_decay(ema_decay: Callable[[int, float], float]) -> None:
+    """``ema_decay(n, decay)`` -> the EMA's decay at update ``n`` (0 for the first) with the reference's
+    warm-up: ``min(decay, (1 + n) / (10 + n))``."""
+    for decay in (0.5, 0.99, 0.999, 0.9999):
+        for n in (0, 1, 2, 9, 10, 100, 1000, 8990, 8991, 89_990, 89_991, 10**6):
+            expected = min(decay, (1.0 + n) / (10.0 + n))
+            got = _run(ema_decay, ("smlib.train.EMA",), n, decay)
+            expect_close(got, expected, f"ema_decay(n={n}, decay={decay})", atol=1e-12, rtol=1e-12)
+
+
+def _tiny_denoiser(seed: int) -> tuple[Any, Any]:
+    """A small EDM-preconditioned x0 denoiser without heads (6 channels, 16 frames), and its diffusion."""
+    from smlib.diffusion import Diffusion
+    from smlib.models import Denoiser, ModelConfig
+
+    diffusion = Diffusion("linear", 1000)
+    cfg = ModelConfig(n_channels=6, n_styles=2, n_contents=2, window=16, prediction="x0", preconditioning="edm",
+                      multitask=False, width=8, width_mult=(1, 2), mid_attention=False, time_dim=16, cond_dim=16,
+                      head_width=8, norm_groups=4, skip_kernel=3, root_velocity=False)
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        model = Denoiser(cfg, diffusion)
+    return model, diffusion
+
+
+_TRAIN_STEP = ("smlib.train.loss_terms", "smlib.train._update", "smlib.train.EMA", "smlib.train.train",
+               "smlib.losses.noise_loss")
+
+
+def check_train_steps(train_steps: Callable[..., Any]) -> None:
+    """``train_steps(model, ema, batches, optimizer, diffusion, decay, generator)`` runs one training step per
+    batch (a dict of ``x0 [B, C, T]``, ``style``, ``content [B]``) and returns the loss of each step.
+
+    Each step draws ``t = torch.randint(0, num_timesteps, (B,), generator=generator)``, then
+    ``noise = torch.randn(x0.shape, generator=generator)``, diffuses (Eq. 7), runs the model, takes the
+    loss ``mean(w_t (x0_hat - x0)^2)`` with ``w_t = 1 / c_out^2 = 1 / (1 - alpha_bar_t)`` (EDM with
+    sigma_data = 1), steps the optimiser on a fresh gradient, then updates ``ema`` (a list of tensors, one per
+    parameter, in place) with the warm-up decay ``min(decay, (1 + n) / (10 + n))``, ``n`` = 0, 1, ...
+
+    Verified by an independent route: the check records the parameters and gradients around every optimiser
+    step (optimizer hooks), recomputes each step's loss and gradient from the recorded parameters and the
+    replayed draws, rebuilds the EMA as the closed-form weighted average of the recorded trajectory, and
+    checks that the loss on a fixed probe fell.
+    """
+    import copy
+
+    model, diffusion = _tiny_denoiser(0)
+    rng = torch.Generator().manual_seed(1)
+    phase = torch.rand(8, 6, 1, generator=rng) * 2 * torch.pi
+    x0 = 1.0 + 1.5 * torch.sin(2 * torch.pi * torch.arange(16.0) / 16 + phase)  # smooth, learnable clips
+    style, content = torch.randint(0, 2, (8,), generator=rng), torch.randint(0, 2, (8,), generator=rng)
+    n_steps = 24
+    batches = [{"x0": x0, "style": style, "content": content} for _ in range(n_steps)]
+    initial = [p.detach().clone() for p in model.parameters()]
+    ema = [p.clone() for p in initial]
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    before, after, grads = [], [], []
+
+    def pre_hook(opt: Any, args: Any, kwargs: Any) -> None:
+        before.append([p.detach().clone() for p in model.parameters()])
+        grads.append([None if p.grad is None else p.grad.detach().clone() for p in model.parameters()])
+
+    def post_hook(opt: Any, args: Any, kwargs: Any) -> None:
+        after.append([p.detach().clone() for p in model.parameters()])
+
+    handles = [optimizer.register_step_pre_hook(pre_hook), optimizer.register_step_post_hook(post_hook)]
+    probe = copy.deepcopy(model)
+    try:
+        got = _run(train_steps, _TRAIN_STEP, model, ema, batches, optimizer, diffusion, 0.9999,
+                   torch.Generator().manual_seed(5))
+    finally:
+        for handle in handles:
+            handle.remove()
+    expect(len(before) == n_steps, f"{n_steps} batches should make {n_steps} optimiser steps, got {len(before)}")
+    got = [float(v) for v in got] if isinstance(got, (list, tuple)) else None
+    expect(got is not None and len(got) == n_steps, f"expected a list of {n_steps} losses, one per step")
+
+    # each step again, from the recorded parameters and the replayed draws
+    alpha_bar = diffusion.alphas_cumprod  # float64
+    draws = torch.Generator().manual_seed(5)
+    expected_losses = []
+    for step, batch in enumerate(batches):
+        t = torch.randint(0, diffusion.num_timesteps, (len(batch["x0"]),), generator=draws)
+        noise = torch.randn(batch["x0"].shape, generator=draws)
+        a = alpha_bar[t].sqrt().float()[:, None, None]
+        b = (1 - alpha_bar[t]).sqrt().float()[:, None, None]
+        with torch.no_grad():
+            for p, value in zip(probe.parameters(), before[step]):
+                p.copy_(value)
+        probe.zero_grad(set_to_none=True)
+        x0_hat = probe(a * batch["x0"] + b * noise, t, batch["style"], batch["content"])["x0"]
+        loss = ((x0_hat - batch["x0"]).square() / b.square()).mean()
+        loss.backward()
+        expected_losses.append(loss.item())
+        where = f"step {step}"
+        expect_close(got[step], loss.item(), f"the loss returned for {where} (draw t first, then the noise)",
+                     rtol=1e-4, atol=1e-6)
+        for i, (p, recorded) in enumerate(zip(probe.parameters(), grads[step])):
+            wanted = p.grad if p.grad is not None else torch.zeros_like(p)
+            if recorded is None:
+                expect(not wanted.any(), f"{where}: parameter {i} had no gradient when the optimiser stepped "
+                                         "(call loss.backward() before optimizer.step())")
+                continue
+            expect_close(recorded, wanted, f"{where}: the gradient of parameter {i} when the optimiser stepped "
+                                           "(a fresh gradient of this step's loss)", rtol=1e-3, atol=1e-6)
+    # the EMA: sum_k w_k theta_k over the trajectory, w_k = (1 - d_k) prod_{j > k} d_j, plus the start
+    decays = np.array([min(0.9999, (1.0 + n) / (10.0 + n)) for n in range(n_steps)])
+    keep = np.array([np.prod(decays[k + 1:]) for k in range(n_steps)])
+    for i, averaged in enumerate(ema):
+        expected = np.prod(decays) * initial[i].double().numpy()
+        for k in range(n_steps):
+            expected = expected + (1 - decays[k]) * keep[k] * after[k][i].double().numpy()
+        expect_close(averaged, expected, f"the EMA of parameter {i} after {n_steps} updates", rtol=1e-4, atol=1e-6)
+    # the loss on a fixed probe (8 noise levels, one noise draw), before and after training
+    t = torch.linspace(0, diffusion.num_timesteps - 1, len(x0)).long()
+    a, b = (v.float()[:, None, None] for v in (alpha_bar[t].sqrt(), (1 - alpha_bar[t]).sqrt()))
+    x_t = a * x0 + b * torch.randn(x0.shape, generator=torch.Generator().manual_seed(11))
+    probe_losses = []
+    for parameters in (initial, after[-1]):
+        with torch.no_grad():
+            for p, value in zip(probe.parameters(), parameters):
+                p.copy_(value)
+            probe_losses.append(float(((probe(x_t, t, style, content)["x0"] - x0) / b).square().mean()))
+    expect(probe_losses[1] < 0.9 * probe_losses[0], f"the loss on a fixed probe batch should fall with training: "
+                                                    f"{probe_losses[0]:.4f} before, {probe_losses[1]:.4f} after")
+
+
 # ----------------------------------------------------------------------------------------------
 # notebooks/06
 # ----------------------------------------------------------------------------------------------
+
+_DDIM = ("smlib.diffusion.Diffusion.ddim_step", "smlib.diffusion.Diffusion.ddpm_step", "smlib.diffusion.to_x0_eps",
+         "smlib.diffusion.from_x0", "smlib.diffusion.Diffusion.predict_eps", "smlib.diffusion.Diffusion.convert")
+_SDEDIT = ("smlib.diffusion.Diffusion.ddim_step", "smlib.diffusion.Diffusion.style_transfer",
+           "smlib.diffusion.Diffusion._ddim_loop", "smlib.diffusion.Diffusion.ddim_sample",
+           "smlib.diffusion.Diffusion.q_sample", "smlib.diffusion.Diffusion.ddim_invert",
+           "smlib.diffusion.Diffusion._x0_hat", "smlib.diffusion.Diffusion.timestep_grid",
+           "smlib.diffusion.Diffusion.start_step", "smlib.editing.transfer", "smlib.diffusion.to_x0_eps")
+
+
+def _ddim_step_float64(x_t: np.ndarray, x0_hat: np.ndarray, alpha_bar: np.ndarray, t: int, t_next: int | None) -> np.ndarray:
+    """One deterministic DDIM step, written out again in float64."""
+    if t_next is None:
+        return x0_hat
+    eps_hat = (x_t - np.sqrt(alpha_bar[t]) * x0_hat) / np.sqrt(1 - alpha_bar[t])
+    return np.sqrt(alpha_bar[t_next]) * x0_hat + np.sqrt(1 - alpha_bar[t_next]) * eps_hat
+
+
+def check_ddim_step(ddim_step: Callable[..., Any]) -> None:
+    """``ddim_step(x_t, t, t_next, x0_hat, alpha_bar)`` -> the deterministic DDIM step (eta = 0) from level
+    ``t`` to ``t_next``: ``sqrt(alpha_bar_s) x0_hat + sqrt(1 - alpha_bar_s) eps_hat`` with
+    ``eps_hat = (x_t - sqrt(alpha_bar_t) x0_hat) / sqrt(1 - alpha_bar_t)``; ``t_next=None`` is the clean end."""
+    alpha_bar = np.cumprod(1 - np.linspace(1e-4, 0.02, 1000))
+    rng = np.random.default_rng(6)
+    for t, t_next in ((999, 979), (500, 480), (40, 20), (20, 0), (40, None)):
+        x_t, x0_hat = rng.normal(size=(5, 2)), rng.normal(size=(5, 2))
+        got = _run(ddim_step, _DDIM, torch.tensor(x_t), t, t_next, torch.tensor(x0_hat), torch.tensor(alpha_bar))
+        expect_close(got, _ddim_step_float64(x_t, x0_hat, alpha_bar, t, t_next),
+                     f"ddim_step(x_t, t={t}, t_next={t_next}, x0_hat, alpha_bar)", atol=1e-9, rtol=1e-7)
+
+
+def _toy_styles() -> tuple[Any, Any]:
+    """Two 'styles' of a 2-D toy: Gaussians at (-2, 0) and (2, 0), the second coordinate the 'content'."""
+    from smlib.diffusion import Diffusion
+    from smlib.toy import GaussianMixtureDenoiser
+
+    diffusion = Diffusion("linear", 1000)
+    model = GaussianMixtureDenoiser(diffusion, means=[[-2.0, 0.0], [2.0, 0.0]], stds=[[0.4, 1.0]],
+                                    labels=[[0, 0], [1, 0]])
+    return model, diffusion
+
+
+def check_sdedit(sdedit: Callable[..., Any]) -> None:
+    """``sdedit(model, x0, t0, sampling_steps, alpha_bar, noise, **cond)`` -> SDEdit with deterministic DDIM:
+    ``start = round(t0 * (T - 1))``, ``x = sqrt(alpha_bar_start) x0 + sqrt(1 - alpha_bar_start) noise``, then DDIM
+    on the ``max(1, round(sampling_steps * (start + 1) / T))`` timesteps evenly spaced from ``start`` down to 0
+    (rounded), the model predicting eps; the last step returns the clean estimate. Checked on a 2-D toy with
+    the exact denoiser, against the same computation in float64."""
+    model, diffusion = _toy_styles()
+    alpha_bar = diffusion.alphas_cumprod.numpy()
+    T = len(alpha_bar)
+    rng = np.random.default_rng(8)
+    for t0, steps in ((0.3, 50), (0.62, 20), (1.0, 10), (0.05, 50)):
+        x0 = np.array([-2.0, 0.0]) + rng.normal(size=(6, 2)) * np.array([0.4, 1.0])
+        noise = rng.normal(size=(6, 2))
+        style = torch.ones(6, dtype=torch.long)
+        start = int(round(t0 * (T - 1)))
+        n = max(1, int(round(steps * (start + 1) / T)))
+        grid = [int(v) for v in np.round(np.linspace(start, 0, min(n, start + 1)))]
+        x = np.sqrt(alpha_bar[start]) * x0 + np.sqrt(1 - alpha_bar[start]) * noise
+        for i, t in enumerate(grid):
+            eps = model(torch.tensor(x), torch.full((len(x),), t), style=style).numpy()
+            x0_hat = (x - np.sqrt(1 - alpha_bar[t]) * eps) / np.sqrt(alpha_bar[t])
+            x = _ddim_step_float64(x, x0_hat, alpha_bar, t, grid[i + 1] if i + 1 < len(grid) else None)
+        got = _run(sdedit, _SDEDIT, model, torch.tensor(x0), t0, steps, torch.tensor(alpha_bar), torch.tensor(noise),
+                   style=style)
+        expect_close(got, x, f"sdedit(model, x0, t0={t0}, sampling_steps={steps}, ...) ({len(grid)} DDIM steps "
+                             f"from t = {start})", atol=1e-6, rtol=1e-6)
+
+
+def check_hold_known(hold_known: Callable[..., Any]) -> None:
+    """``hold_known(x, known, mask, alpha_bar_s, noise)`` -> ``x`` with its known part (``mask`` 1,
+    broadcasting) replaced by ``known`` noised to level s with Eq. 7 and the given ``noise``;
+    ``alpha_bar_s=None`` means the clean end (``known`` itself)."""
+    switched = ("smlib.diffusion.Diffusion._hold_known", "smlib.diffusion.Diffusion.q_sample",
+                "smlib.diffusion.Diffusion._renoise")
+    rng = np.random.default_rng(9)
+    cases = (((7, 2), np.array([[1.0, 0.0]])), ((3, 5, 8), (np.arange(8) < 3).astype(float)[None, None]),
+             ((2, 4, 6), rng.integers(0, 2, size=(2, 4, 6)).astype(float)))
+    for shape, mask in cases:
+        for alpha_bar_s in (0.9, 0.2, 0.003, None):
+            x, known, noise = rng.normal(size=shape), rng.normal(size=shape), rng.normal(size=shape)
+            level = known if alpha_bar_s is None else np.sqrt(alpha_bar_s) * known + np.sqrt(1 - alpha_bar_s) * noise
+            expected = mask * level + (1 - mask) * x
+            got = _run(hold_known, switched, torch.tensor(x), torch.tensor(known), torch.tensor(mask), alpha_bar_s,
+                       torch.tensor(noise))
+            expect_close(got, expected, f"hold_known(x {shape}, known, mask {np.shape(mask)}, alpha_bar_s={alpha_bar_s})",
+                         atol=1e-10, rtol=1e-9)
 
 
 # ----------------------------------------------------------------------------------------------

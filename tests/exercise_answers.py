@@ -122,14 +122,261 @@ register(exercises.check_snr_crossing,
 # ----------------------------------------------------------------------------------------------
 
 
+_NB04_SWITCHES = {"noise": None, "root": "use_root", "foot": "use_foot", "velocity": "use_physical",
+                  "acceleration": "use_physical", "foot_skate": "use_physical", "adversarial": "use_discriminator"}
+
+
+def _nb04_total(terms, weights, *, switches=None, use_lambdas=True, mean=False, detach=False):
+    switches = _NB04_SWITCHES if switches is None else switches
+    total, count = torch.zeros((), dtype=torch.float64), 0
+    for name, value in terms.items():
+        switch = switches[name]
+        if switch is not None and not getattr(weights, switch):
+            continue
+        total = total + (getattr(weights, name) if use_lambdas else 1.0) * value.reshape(())
+        count += 1
+    total = total / max(count, 1) if mean else total
+    return torch.tensor(float(total), dtype=torch.float64) if detach else total
+
+
+register(exercises.check_total_loss,
+         right=[(_nb04_total,)],
+         wrong={"every present term, switches ignored": (lambda tm, w: _nb04_total(tm, w, switches=dict.fromkeys(_NB04_SWITCHES)),),
+                "foot_skate not switched by use_physical": (lambda tm, w: _nb04_total(tm, w, switches={**_NB04_SWITCHES, "foot_skate": None}),),
+                "foot_skate switched by use_foot": (lambda tm, w: _nb04_total(tm, w, switches={**_NB04_SWITCHES, "foot_skate": "use_foot"}),),
+                "the lambdas left out": (lambda tm, w: _nb04_total(tm, w, use_lambdas=False),),
+                "the mean of the weighted terms": (lambda tm, w: _nb04_total(tm, w, mean=True),),
+                "a detached total": (lambda tm, w: _nb04_total(tm, w, detach=True),)},
+         library=(lambda tm, w: __import__("smlib.losses", fromlist=["total_loss"]).total_loss(tm, w)[0],))
+
+
+def _nb04_acceleration(x0_hat, target=None, *, order=2, dim=-1, reduce="mean", difference_of_squares=False,
+                       ignore_target=False):
+    a = x0_hat.diff(n=order, dim=dim)
+    if target is not None and not ignore_target:
+        b = target.diff(n=order, dim=dim)
+        squared = a.square() - b.square() if difference_of_squares else (a - b).square()
+    else:
+        squared = a.square()
+    if reduce == "sum":
+        return squared.sum()
+    if reduce == "batch":
+        return squared.sum(dim=(1, 2)).mean()
+    return squared.mean()
+
+
+register(exercises.check_acceleration_loss,
+         right=[(_nb04_acceleration,)],
+         wrong={"first differences (Eq. 9)": (lambda x, y: _nb04_acceleration(x, y, order=1),),
+                "second differences over the channels": (lambda x, y: _nb04_acceleration(x, y, dim=1),),
+                "a sum instead of a mean": (lambda x, y: _nb04_acceleration(x, y, reduce="sum"),),
+                "summed over channels and frames, mean over the batch (the reference)": (lambda x, y: _nb04_acceleration(x, y, reduce="batch"),),
+                "difference of the squares": (lambda x, y: _nb04_acceleration(x, y, difference_of_squares=True),),
+                "the target ignored (Eq. 10 as printed)": (lambda x, y: _nb04_acceleration(x, y, ignore_target=True),)},
+         library=(lambda x, y: __import__("smlib.losses", fromlist=["acceleration_loss"]).acceleration_loss(x, y),))
+
+
+def _nb04_foot_skate(feet, contacts, *, axes=(0, 2), planted="both", per="planted", squared=True):
+    step = feet[:, 1:, :, list(axes)] - feet[:, :-1, :, list(axes)]  # [B, T-1, 4, k]
+    now, before = contacts[:, :, 1:], contacts[:, :, :-1]
+    down = {"both": now * before, "now": now, "either": torch.clamp(now + before, max=1)}[planted]
+    down = down.transpose(1, 2).to(step.dtype)  # [B, T-1, 4]
+    size = step.square().sum(-1) if squared else step.square().sum(-1).sqrt()
+    total = (size * down).sum()
+    return total / (down.sum().clamp_min(1) if per == "planted" else down.numel())
+
+
+register(exercises.check_foot_skate,
+         right=[(_nb04_foot_skate,)],
+         wrong={"the height counted too": (lambda f, c: _nb04_foot_skate(f, c, axes=(0, 1, 2)),),
+                "planted at the later frame only": (lambda f, c: _nb04_foot_skate(f, c, planted="now"),),
+                "planted at either frame": (lambda f, c: _nb04_foot_skate(f, c, planted="either"),),
+                "divided by every step, planted or not": (lambda f, c: _nb04_foot_skate(f, c, per="all"),),
+                "step lengths, not squared": (lambda f, c: _nb04_foot_skate(f, c, squared=False),)},
+         library=(lambda f, c: __import__("smlib.losses", fromlist=["foot_skate_loss"]).foot_skate_loss(f, c),))
+
+
 # ----------------------------------------------------------------------------------------------
 # notebooks/05
 # ----------------------------------------------------------------------------------------------
 
 
+def _nb05_decay(n, decay, *, shift=1, cap=True, use_max=False):
+    warm = (shift + n) / (9 + shift + n)
+    if not cap:
+        return warm
+    return max(decay, warm) if use_max else min(decay, warm)
+
+
+def _nb05_library_decay(n, decay):
+    from smlib.train import EMA
+
+    net = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        net.weight.fill_(0.0)
+    ema = EMA(net, decay)
+    with torch.no_grad():
+        net.weight.fill_(1.0)
+    ema.update(net, n)
+    return 1 - float(ema.model.weight)
+
+
+register(exercises.check_ema_decay,
+         right=[(_nb05_decay,)],
+         wrong={"no cap at the decay": (lambda n, d: _nb05_decay(n, d, cap=False),),
+                "warm-up counted from 0: n / (9 + n)": (lambda n, d: _nb05_decay(n, d, shift=0),),
+                "warm-up one update late: (2 + n) / (11 + n)": (lambda n, d: _nb05_decay(n, d, shift=2),),
+                "max instead of min": (lambda n, d: _nb05_decay(n, d, use_max=True),),
+                "decay to the power n": (lambda n, d: d ** n,)},
+         library=(_nb05_library_decay,))
+
+
+def _nb05_train_steps(model, ema, batches, optimizer, diffusion, decay, generator, *, zero_grad=True,
+                      warmup=True, warmup_shift=1, weighted=True, ema_first=False, step_first=False,
+                      swap_decay=False):
+    losses = []
+    alpha_bar = diffusion.alphas_cumprod
+
+    def average(n):
+        d = min(decay, (warmup_shift + n) / (9 + warmup_shift + n)) if warmup else decay
+        with torch.no_grad():
+            for avg, p in zip(ema, model.parameters()):
+                if swap_decay:
+                    avg.copy_((1 - d) * avg + d * p)
+                else:
+                    avg.mul_(d).add_(p.detach(), alpha=1 - d)
+
+    for n, batch in enumerate(batches):
+        x0 = batch["x0"]
+        t = torch.randint(0, diffusion.num_timesteps, (len(x0),), generator=generator)
+        noise = torch.randn(x0.shape, generator=generator)
+        x_t = diffusion.q_sample(x0, t, noise)
+        x0_hat = model(x_t, t, batch["style"], batch["content"])["x0"]
+        weight = 1 / (1 - alpha_bar[t]).float()[:, None, None] if weighted else 1.0
+        loss = (weight * (x0_hat - x0).square()).mean()
+        if zero_grad:
+            optimizer.zero_grad()
+        if step_first:
+            optimizer.step()
+            loss.backward()
+        else:
+            loss.backward()
+            if ema_first:
+                average(n)
+            optimizer.step()
+        if not ema_first:
+            average(n)
+        losses.append(loss.item())
+    return losses
+
+
+def _nb05_library_train_steps(model, ema, batches, optimizer, diffusion, decay, generator):
+    from smlib.train import EMA
+
+    averaged = EMA(model, decay)
+    return _nb05_train_steps(model, list(averaged.model.parameters()), batches, optimizer, diffusion, decay, generator)
+
+
+register(exercises.check_train_steps,
+         right=[(_nb05_train_steps,)],
+         wrong={"no zero_grad: gradients pile up": (lambda *a: _nb05_train_steps(*a, zero_grad=False),),
+                "the EMA without its warm-up": (lambda *a: _nb05_train_steps(*a, warmup=False),),
+                "the warm-up one update late": (lambda *a: _nb05_train_steps(*a, warmup_shift=2),),
+                "the x0 error without the EDM weight 1 / c_out^2": (lambda *a: _nb05_train_steps(*a, weighted=False),),
+                "the EMA updated before the optimiser step": (lambda *a: _nb05_train_steps(*a, ema_first=True),),
+                "optimizer.step() before loss.backward()": (lambda *a: _nb05_train_steps(*a, step_first=True),),
+                "decay and 1 - decay swapped": (lambda *a: _nb05_train_steps(*a, swap_decay=True),)},
+         library=(_nb05_library_train_steps,))
+
+
 # ----------------------------------------------------------------------------------------------
 # notebooks/06
 # ----------------------------------------------------------------------------------------------
+
+
+def _nb06_ddim_step(x_t, t, t_next, x0_hat, alpha_bar, *, sqrt=True, eps_at_next=False, no_direction=False,
+                    end_at_zero=False):
+    if t_next is None and not end_at_zero:
+        return x0_hat
+    s = 0 if t_next is None else t_next
+    root = (lambda v: v.sqrt()) if sqrt else (lambda v: v)
+    a_t = alpha_bar[s] if eps_at_next else alpha_bar[t]
+    eps_hat = (x_t - root(a_t) * x0_hat) / root(1 - a_t)
+    direction = 0 if no_direction else root(1 - alpha_bar[s]) * eps_hat
+    return root(alpha_bar[s]) * x0_hat + direction
+
+
+register(exercises.check_ddim_step,
+         right=[(_nb06_ddim_step,)],
+         wrong={"alpha_bar without square roots": (lambda *a: _nb06_ddim_step(*a, sqrt=False),),
+                "eps_hat from the next level's alpha_bar": (lambda *a: _nb06_ddim_step(*a, eps_at_next=True),),
+                "no noise direction: sqrt(alpha_bar_s) x0_hat only": (lambda *a: _nb06_ddim_step(*a, no_direction=True),),
+                "the clean end taken as t = 0": (lambda *a: _nb06_ddim_step(*a, end_at_zero=True),)},
+         library=(lambda x_t, t, t_next, x0_hat, alpha_bar: __import__("smlib.diffusion", fromlist=["Diffusion"])
+                  .Diffusion().ddim_step(x_t, t, t_next, x0_hat),))
+
+
+def _nb06_sdedit(model, x0, t0, sampling_steps, alpha_bar, noise, *, start_rule="round", whole_chain=False,
+                 output="eps", frozen_eps=False, **cond):
+    T = len(alpha_bar)
+    start = int(round(t0 * (T - 1))) if start_rule == "round" else int(t0 * (T - 1))
+    if whole_chain:
+        n = sampling_steps
+    else:
+        n = max(1, round(sampling_steps * (start + 1) / T))
+    grid = [int(v) for v in torch.linspace(start, 0, min(n, start + 1)).round()]
+    x = alpha_bar[start].sqrt() * x0 + (1 - alpha_bar[start]).sqrt() * noise
+    for i, t in enumerate(grid):
+        out = model(x, torch.full((len(x),), t, dtype=torch.long), **cond)
+        if frozen_eps:
+            out = noise
+        x0_hat = out if output == "x0" else (x - (1 - alpha_bar[t]).sqrt() * out) / alpha_bar[t].sqrt()
+        x = _nb06_ddim_step(x, t, grid[i + 1] if i + 1 < len(grid) else None, x0_hat, alpha_bar)
+    return x
+
+
+def _nb06_library_sdedit(model, x0, t0, sampling_steps, alpha_bar, noise, **cond):
+    return model.diffusion.style_transfer(model, x0, t0, sampling_steps=sampling_steps, noise=noise, clip_x0=None,
+                                          **cond).x0
+
+
+register(exercises.check_sdedit,
+         right=[(_nb06_sdedit,)],
+         wrong={"start = int(t0 (T - 1)), rounded down": (lambda *a, **k: _nb06_sdedit(*a, start_rule="floor", **k),),
+                "sampling_steps steps from start, not a share of them": (lambda *a, **k: _nb06_sdedit(*a, whole_chain=True, **k),),
+                "the model's eps taken as x0": (lambda *a, **k: _nb06_sdedit(*a, output="x0", **k),),
+                "the starting noise as eps at every step (B4)": (lambda *a, **k: _nb06_sdedit(*a, frozen_eps=True, **k),)},
+         library=(_nb06_library_sdedit,))
+
+
+def _nb06_hold_known(x, known, mask, alpha_bar_s, noise, *, clean=False, sqrt=True, inverted=False, swapped=False):
+    if alpha_bar_s is None or clean:
+        level = known
+    else:
+        a, b = (alpha_bar_s ** 0.5, (1 - alpha_bar_s) ** 0.5) if sqrt else (alpha_bar_s, 1 - alpha_bar_s)
+        a, b = (b, a) if swapped else (a, b)
+        level = a * known + b * noise
+    mask = 1 - mask if inverted else mask
+    return mask * level + (1 - mask) * x
+
+
+def _nb06_library_hold_known(x, known, mask, alpha_bar_s, noise):
+    from smlib.diffusion import Diffusion
+
+    diffusion = Diffusion()
+    if alpha_bar_s is None:
+        return torch.lerp(x, known, mask)
+    s = int(torch.argmin((diffusion.alphas_cumprod - alpha_bar_s).abs()))
+    return torch.lerp(x, diffusion.q_sample(known, s, noise), mask)
+
+
+register(exercises.check_hold_known,
+         right=[(_nb06_hold_known,)],
+         wrong={"the known part pasted clean at every level": (lambda *a: _nb06_hold_known(*a, clean=True),),
+                "alpha_bar without square roots": (lambda *a: _nb06_hold_known(*a, sqrt=False),),
+                "the mask the wrong way round": (lambda *a: _nb06_hold_known(*a, inverted=True),),
+                "signal and noise coefficients swapped": (lambda *a: _nb06_hold_known(*a, swapped=True),)},
+         library=(_nb06_library_hold_known,))
 
 
 # ----------------------------------------------------------------------------------------------
