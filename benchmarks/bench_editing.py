@@ -41,6 +41,9 @@ from smlib.xia import CONTENTS, STYLES  # noqa: E402
 from timing import best_of  # noqa: E402
 
 
+GUIDANCES = (0.0, 0.1, 0.3, 1.0)  # root guidance scales tried for trajectory following
+
+
 def skating(features: np.ndarray, cleanup: bool) -> float:
     """Foot skating of one clip ``[T, 132]`` (contacts found from its own joint positions)."""
     positions = remove_foot_skating(features).world_positions() if cleanup else joint_positions(features[None])[0]
@@ -79,6 +82,34 @@ def measure_paths(run, data, indices, guidances, seed) -> list[dict]:
         print(f"trajectory, root guidance {g}: root head's path error {rows[-1]['root_head_error']:.2f}, skating "
               f"{rows[-1]['skating']:.2f} -> {rows[-1]['skating_cleaned']:.2f} after clean-up "
               f"(real {rows[-1]['skating_real']:.2f}, {rows[-1]['skating_cleaned_ratio']:.2f}x)")
+    return rows
+
+
+def synthetic_paths(n_frames: int = 90, speed: float = 15.0) -> dict[str, np.ndarray]:
+    """Three drawn paths ``[T, 2]`` (x, z) at a walking speed (units/s): a line, a circle, an S."""
+    s = np.arange(n_frames) * speed / FPS  # arc length
+    radius = 30.0
+    circle = np.stack([radius * np.sin(s / radius), radius * (1 - np.cos(s / radius))], 1)
+    wave = np.stack([8.0 * np.sin(2 * np.pi * s / s[-1]), s], 1)
+    return {"line": np.stack([np.zeros_like(s), s], 1), "circle": circle, "s-curve": wave}
+
+
+def measure_drawn_paths(run, guidances, seed) -> list[dict]:
+    """Every style walking three drawn paths, at each root guidance scale."""
+    rows = []
+    walk = CONTENTS.index("walk")
+    for g in guidances:
+        raw, clean, shake = [], [], []
+        for name, path in synthetic_paths().items():
+            for style in range(len(STYLES)):
+                out = follow_path(run, path, style, walk, root_guidance=g, seed=seed + style)[0]
+                raw.append(skating(out, False))
+                clean.append(skating(out, True))
+                shake.append(jitter(joint_positions(out[None])))
+        rows.append({"root_guidance": g, "n": len(raw), "skating": float(np.mean(raw)),
+                     "skating_cleaned": float(np.mean(clean)), "jitter": float(np.mean(shake))})
+        print(f"drawn paths, root guidance {g}: skating {rows[-1]['skating']:.2f} -> {rows[-1]['skating_cleaned']:.2f} "
+              f"after clean-up, jitter {rows[-1]['jitter']:.1f}")
     return rows
 
 
@@ -181,8 +212,9 @@ def main() -> None:
         indices = np.flatnonzero(data.clip_split == args.split)
         classifiers = resolve_classifiers(data, args.classifiers, Path(run.path).parent, say=lambda *a: None)
         start = time.perf_counter()
-        if not args.skip_paths:
-            result["trajectory"] = measure_paths(run, data, indices, (0.0, 1.0), args.seed)
+        if not args.skip_paths:  # noqa
+            result["trajectory"] = measure_paths(run, data, indices, GUIDANCES, args.seed)
+            result["drawn_paths"] = measure_drawn_paths(run, GUIDANCES, args.seed)
         result["inbetween"] = measure_inbetween(run, data, indices, args.keep, (0, 2), args.seed)
         result["long"] = measure_long(run, classifiers, args.seconds, args.seed)
         result["measure_seconds"] = time.perf_counter() - start

@@ -14,12 +14,13 @@ fills in the rest. What is known differs:
 - **long clips** (``generate_long``): each window's first frames are the previous window's last.
 
 In the multi-task model the root is a head, not a diffused channel, so "keeping" or "following"
-a root cannot be done by replacement. Two things do it: the output's root is the given one
-(``Run.decode(root=...)``), and **reconstruction guidance** (``RootGuidance``, after Ho et al.'s
-video diffusion, 2022) steers the pose so that the root head agrees with the given path: each
-step's clean estimate is moved down the gradient of the root head's error. Without it the legs
-walk at the model's own pace while the body follows another path, and the feet slide.
-Notebooks/06, sections 6-8, teach it and measure both (decision D14).
+a root cannot be done by replacement. The output's root is simply the given one, and the foot
+clean-up pins the feet that then slide. **Reconstruction guidance** (``RootGuidance``, after Ho
+et al.'s video diffusion, 2022) can also steer the pose so that the root head agrees with the
+given path, moving each step's clean estimate down the gradient of the root head's error; it was
+measured and is off by default: it lowered the contact agreement of transfers and shook walks
+along drawn paths (decision D14). Where known frames meet generated ones, ``smooth_joins``
+removes the jolt that replacement leaves (D16). Taught in notebooks/06, sections 5-9.
 """
 
 from __future__ import annotations
@@ -289,13 +290,16 @@ def path_root(path: np.ndarray, height: float) -> np.ndarray:
 
 @torch.no_grad()
 def follow_path(run: Run, path: Any, style: Any = "neutral", content: Any = "walk", *, n: int = 1,
-                sampling_steps: int = 50, root_guidance: float = 1.0, guidance: float = 0.0, seed: int = 0,
-                keep_path: bool = True, clip_x0: Any = DEFAULT_CLIP_X0) -> np.ndarray:
+                sampling_steps: int = 50, root_guidance: float = 0.0, guidance: float = 0.0, seed: int = 0,
+                keep_path: bool = True, final_timestep: int = FINAL_TIMESTEP,
+                clip_x0: Any = DEFAULT_CLIP_X0) -> np.ndarray:
     """Clips ``[n, T, 132]`` of ``style`` and ``content`` walking ``path`` (see ``read_path``).
 
-    The pose is generated from noise with ``RootGuidance`` towards the path's steps (so the legs
-    keep pace with it); the result's ground path and facing are the path itself, its height the
-    model's. ``T`` is the path's length. ``keep_path=False`` returns the root the model's head
+    The pose is generated from noise under the labels; the result's ground path and facing are
+    the path itself, its height the model's. ``root_guidance > 0`` steers the pose with
+    ``RootGuidance`` towards the path's steps; it is off by default because on drawn paths it
+    shook the walk far more than it saved in skating (decision D14); the foot clean-up
+    (``postprocess.remove_foot_skating``) is what pins the feet. ``T`` is the path's length. ``keep_path=False`` returns the root the model's head
     gives instead (how closely the guidance steered it).
     """
     values = read_path(path)
@@ -308,6 +312,7 @@ def follow_path(run: Run, path: Any, style: Any = "neutral", content: Any = "wal
     x_T = torch.randn((n, run.n_diffused, len(values)), generator=torch.Generator().manual_seed(int(seed))).to(device)
     model = _model(run, guidance, path_steps(run, root), root_guidance)
     result = run.diffusion.ddim_sample(model, x_T=x_T, sampling_steps=sampling_steps, clip_x0=clip_x0,
+                                       final_timestep=final_timestep,
                                        style=torch.full((n,), style_id, device=device),
                                        content=torch.full((n,), content_id, device=device))
     return with_root(run.decode(result), root) if keep_path else run.decode(result)

@@ -32,6 +32,7 @@ from smlib.diffusion import DEFAULT_CLIP_X0, ClassifierFreeGuidance, SampleResul
 from smlib.errors import DataError, SmlibError
 from smlib.files import atomic_write
 from smlib.editing import METHODS, check_length, load_clip, transfer  # noqa: F401  (transfer lived here)
+from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run, load_run, pretrained_checkpoint
 from smlib.xia import CONTENTS, STYLES, Labels, grid_labels, parse_clip_name, parse_labels  # noqa: F401
 
@@ -88,6 +89,7 @@ def generate(
     noise: torch.Tensor | None = None,
     model: torch.nn.Module | None = None,
     progress: bool = False,
+    final_timestep: int = FINAL_TIMESTEP,
 ) -> np.ndarray:
     """``n`` clips per (style, content) pair as raw features ``[N, T, 132]``, one batched sampler call.
 
@@ -102,6 +104,8 @@ def generate(
         noise: the starting noise ``[N, D, T]`` instead of drawing it (e.g. one noise, many labels).
         model: a stand-in for ``run.model`` with the same call signature (e.g. a ``StyleMixture``).
         progress: show a progress bar over the sampling steps.
+        final_timestep: where DDIM's chain ends (``recipe.FINAL_TIMESTEP``, decision D15; 0 walks
+            it to the end). DDPM always walks every step.
 
     Taught in notebooks/06, section 1.
     """
@@ -117,8 +121,9 @@ def generate(
     step_noise = torch.Generator(device=device).manual_seed(int(seed) + 1)  # DDPM's per-step noise
     cond = dict(style=torch.as_tensor(style_ids, device=device), content=torch.as_tensor(content_ids, device=device))
     guided = _guided(run, guidance, content_guidance, model)
+    extra = dict(final_timestep=final_timestep) if sampler == "ddim" else {}
     result = _run_sampler(run, guided, sampler, sampling_steps, x_T=noise.to(device), generator=step_noise,
-                          clip_x0=clip_x0, progress=progress, **cond)
+                          clip_x0=clip_x0, progress=progress, **extra, **cond)
     return decode(run, result)
 
 
@@ -217,8 +222,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                                                                "clip instead of keeping the source's path and facing")
     what.add_argument("--keep-contacts", action="store_true", help="transfer: give the result the source's foot "
                                                                    "contacts (--cleanup then pins them)")
-    what.add_argument("--root-guidance", type=float, default=None,
-                      help="RootGuidance scale towards the kept or given path (default: 1 with --trajectory, else 0)")
+    what.add_argument("--root-guidance", type=float, default=0.0,
+                      help="RootGuidance scale towards the kept or given path (0: off; decision D14)")
     what.add_argument("--trajectory", metavar="PATH", help="walk this path: a BVH (its root), or a .npy/.csv of x, z "
                                                          "(and optionally yaw) per frame")
     what.add_argument("--keep-start", type=int, default=0, help="in-betweening: frames kept at the clip's start")
@@ -314,7 +319,7 @@ def cli_main(args: argparse.Namespace) -> int:
             style_ids = np.asarray(parse_labels(args.style, STYLES, "style"), np.int64)
             features = editing.transfer(run, args.clip, style_ids, args.t0, method=args.method, content=content_id,
                                         sampling_steps=steps, guidance=args.guidance, keep_root=not args.free_root,
-                                        root_guidance=args.root_guidance or 0.0, keep_contacts=args.keep_contacts,
+                                        root_guidance=args.root_guidance, keep_contacts=args.keep_contacts,
                                         seed=args.seed)
             names = [f"{stem}_to_{STYLES[s]}" for s in style_ids]
             columns = [STYLES[s] for s in style_ids]
@@ -323,7 +328,7 @@ def cli_main(args: argparse.Namespace) -> int:
         style = args.style if args.style != "all" else "neutral"
         (style_id,) = parse_labels(style, STYLES, "style")
         (content_id,) = parse_labels(args.content or "walk", CONTENTS, "content")
-        guidance = 1.0 if args.root_guidance is None else args.root_guidance
+        guidance = args.root_guidance
         features = editing.follow_path(run, args.trajectory, style_id, content_id, n=args.n, sampling_steps=steps,
                                        root_guidance=guidance, guidance=args.guidance, seed=args.seed)
         style_ids, content_ids = np.full(args.n, style_id, np.int64), np.full(args.n, content_id, np.int64)
