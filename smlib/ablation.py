@@ -55,7 +55,7 @@ from smlib.files import atomic_write, atomic_write_json
 from smlib.layout import n_diffused
 from smlib.metrics import fid, resample_rows
 from smlib.recipe import TrainConfig, apply_variant, config_differences
-from smlib.runs import load_checkpoint, load_run, read_history
+from smlib.runs import CHECKPOINT_NAME, load_checkpoint, load_run, read_history
 from smlib.train import train
 
 # ----------------------------------------------------------------------------- the variants
@@ -241,7 +241,7 @@ def shared_classifiers(data: PreparedData, path: Path, steps: int | None = None,
 def _ensure_trained(cfg: TrainConfig, data: PreparedData, run_dir: Path, progress: bool,
                     say: Callable[[str], None]) -> None:
     """Train ``run_dir`` to ``cfg.max_steps``: skip it when done, resume it when interrupted."""
-    ckpt_path = run_dir / "checkpoint.pt"
+    ckpt_path = run_dir / CHECKPOINT_NAME
     if ckpt_path.is_file():
         state = load_checkpoint(ckpt_path)
         different = [d.split(":")[0] for d in config_differences(state["config"], cfg.to_dict())]

@@ -27,7 +27,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .errors import BVHError, DataError
+from .errors import BVHError, DataError, SmlibError
+from .files import atomic_write_text
 from .kinematics import forward_kinematics
 from .rotations import EULER_ORDERS, euler_to_quat, quat_to_euler
 
@@ -129,7 +130,7 @@ class Motion:
     def downsample(self, step: int) -> "Motion":
         """Every ``step``-th frame from frame 0, with the frame time scaled to match."""
         if int(step) != step or step < 1:
-            raise ValueError(f"downsample step {step!r}: expected a positive integer")
+            raise SmlibError(f"downsample step {step!r}: expected a positive integer")
         translations = {j: t[::step] for j, t in self.translations.items()}
         return Motion(self.joint_names, self.parents, self.offsets, self.rotations[::step], self.root_positions[::step],
                       self.frame_time * step, self.end_sites, translations, self.channels)
@@ -481,7 +482,7 @@ def write_bvh(path: str | Path, motion: Motion, order: str = "zyx", decimals: in
         motion = motion.scaled(scale)
     order = order.lower()
     if order not in EULER_ORDERS:
-        raise ValueError(f"write_bvh order {order!r}: expected one of {', '.join(EULER_ORDERS)}")
+        raise SmlibError(f"write_bvh order {order!r}: expected one of {', '.join(EULER_ORDERS)}")
     single_root = motion.n_joints > 0 and motion.parents[0] == -1 and (motion.parents < 0).sum() == 1
     if not single_root or _depth_first_order(motion.parents) != list(range(motion.n_joints)):
         raise DataError("write_bvh: joints must be listed depth-first from a single root (each parent before its subtree)")
@@ -502,4 +503,4 @@ def write_bvh(path: str | Path, motion: Motion, order: str = "zyx", decimals: in
     row = " ".join([fmt] * values.shape[1])
     # One %-format over all values at once (no Python loop per frame or per value).
     body = "\n".join([row] * motion.n_frames) % tuple(values.ravel())
-    Path(path).write_text("\n".join(lines) + "\n" + body + ("\n" if body else ""))
+    atomic_write_text(path, "\n".join(lines) + "\n" + body + ("\n" if body else ""))

@@ -40,6 +40,9 @@ from smlib.errors import SmlibError
 #: What a denoiser can predict.
 PREDICTIONS = ("eps", "x0", "v")
 
+#: The samplers, by the name the CLI and ``sampling.generate`` take.
+SAMPLERS = ("ddim", "ddpm")
+
 #: Default clamp of the predicted x_0 while sampling (decision D3 in docs/decisions.md). The
 #: reference clamps to [-1, 1] on z-scored data, which truncates about 20% of real rotation values
 #: (bug B3), so it is not the default.

@@ -37,7 +37,7 @@ from smlib.bvh import Motion, read_bvh
 from smlib.diffusion import DEFAULT_CLIP_X0, ClassifierFreeGuidance, Inpainting
 from smlib.errors import DataError, SmlibError
 from smlib.features import motion_to_features
-from smlib.layout import CONTACT_CHANNELS, GROUND_CHANNELS, N_FEATURES, N_MOTION, YAW_CHANNEL
+from smlib.layout import CONTACT_CHANNELS, GROUND_CHANNELS, N_FEATURES, ROOT_CHANNELS, YAW_CHANNEL
 from smlib.normalize import _wrap_angle
 from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run
@@ -130,7 +130,7 @@ def _model(run: Run, guidance: float, target: Tensor | None, root_guidance: floa
 # ----------------------------------------------------------------------------------- roots out
 def root_of(features: np.ndarray) -> np.ndarray:
     """The raw root channels x, y, z, yaw ``[..., T, 4]`` of features."""
-    return np.asarray(features)[..., N_MOTION - 4:N_MOTION]
+    return np.asarray(features)[..., ROOT_CHANNELS]
 
 
 def with_root(features: np.ndarray, root: np.ndarray, keep_height: bool = False) -> np.ndarray:
@@ -141,7 +141,7 @@ def with_root(features: np.ndarray, root: np.ndarray, keep_height: bool = False)
     """
     out = np.array(features, dtype=np.float64)
     channels = [*GROUND_CHANNELS, YAW_CHANNEL] + ([GROUND_CHANNELS[0] + 1] if keep_height else [])
-    offset = N_MOTION - 4
+    offset = ROOT_CHANNELS.start
     out[..., channels] = np.asarray(root)[..., [c - offset for c in channels]]
     return out
 
@@ -306,7 +306,7 @@ def follow_path(run: Run, path: Any, style: Any = "neutral", content: Any = "wal
     check_length(run, len(values), "the path")
     (style_id,) = parse_labels(style, STYLES, "style")
     (content_id,) = parse_labels(content, CONTENTS, "content")
-    height = float(run.normalizer.mean[N_MOTION - 3])  # the training clips' mean root height
+    height = float(run.normalizer.mean[ROOT_CHANNELS.start + 1])  # the training clips' mean root height
     root = np.repeat(path_root(values, height)[None], n, 0)
     device = run.device
     x_T = torch.randn((n, run.n_diffused, len(values)), generator=torch.Generator().manual_seed(int(seed))).to(device)
@@ -448,7 +448,7 @@ def inbetween(run: Run, clip: Any, keep_start: int, keep_end: int, style: Any = 
     result.x0 = smooth_joins(result.x0, inpaint.mask, join_span)
     out = run.decode(result)
     root = _join_roots(root_of(out), root_of(features), keep_start, keep_end)
-    out[..., N_MOTION - 4:N_MOTION] = smooth_root_joins(root, inpaint.mask.cpu(), join_span)
+    out[..., ROOT_CHANNELS] = smooth_root_joins(root, inpaint.mask.cpu(), join_span)
     kept = np.r_[0:keep_start, T - keep_end:T]
     out[:, kept] = features[kept]
     return out
@@ -510,7 +510,7 @@ def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int =
             before = np.concatenate(pieces, axis=1)[:, -overlap:]
             root = np.concatenate([root_of(before), root_of(joined)[:, overlap:]], axis=1)
             known = np.r_[np.ones(overlap), np.zeros(length - overlap)]
-            joined[:, overlap:, N_MOTION - 4:N_MOTION] = smooth_root_joins(root, known, join_span)[:, overlap:]
+            joined[:, overlap:, ROOT_CHANNELS] = smooth_root_joins(root, known, join_span)[:, overlap:]
             pieces.append(joined[:, overlap:])
             seams.append(done)
             done += length - overlap
@@ -533,5 +533,5 @@ def _continue_root(pieces: list[np.ndarray], raw: np.ndarray, overlap: int) -> n
     z = -ground[..., 0] * sin + ground[..., 1] * cos
     root[..., 0], root[..., 2] = x + anchor[:, None, 0], z + anchor[:, None, 2]
     root[..., 3] = _wrap_angle(root[..., 3] + turn[:, None])
-    out[..., N_MOTION - 4:N_MOTION] = root
+    out[..., ROOT_CHANNELS] = root
     return out

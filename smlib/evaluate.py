@@ -39,7 +39,8 @@ from smlib.config import budget
 from smlib.data import PreparedData
 from smlib.errors import CheckpointError, DataError, EvaluationError  # noqa: F401
 from smlib.features import foot_contacts
-from smlib.files import atomic_write_json
+from smlib.diffusion import SAMPLERS
+from smlib.files import atomic_write, atomic_write_json
 from smlib.layout import CONTACT_CHANNELS, N_ROTATION
 from smlib.metrics import (  # noqa: F401  (re-exported)
     FPS, bootstrap_ci, fid, foot_skating, frechet_distance, jitter, joint_positions, kernel_inception_distance,
@@ -51,7 +52,6 @@ from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run, check_data
 from smlib.windows import WindowSet
 
-SAMPLERS = ("ddim", "ddpm")
 REFERENCE_SPLITS = ("heldout", "validation")
 WINDOW_CHOICES = ("unpadded", "all")
 
@@ -360,9 +360,9 @@ def evaluate_model(run: Run, data: PreparedData, classifiers: Classifiers | str 
         metrics[f"seconds_{stage}"], previous = mark - previous, mark
     metrics["seconds_total"] = time.perf_counter() - start
     if features_path is not None:
-        np.savez(features_path, real=real_content, generated=gen_content, real_style=real_style,
-                 generated_style=gen_style, styles=styles, contents=contents, real_clips=groups[1],
-                 generated_clips=groups[0])
+        arrays = dict(real=real_content, generated=gen_content, real_style=real_style, generated_style=gen_style,
+                      styles=styles, contents=contents, real_clips=groups[1], generated_clips=groups[0])
+        atomic_write(features_path, lambda handle: np.savez(handle, **arrays))
     return jsonable(metrics)
 
 

@@ -18,6 +18,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from .errors import SmlibError
 from .rotations import Array, _pair, _xp, quat_mul, quat_normalize, quat_to_matrix
 
 
@@ -25,7 +26,7 @@ def _depth_levels(parents: Sequence[int] | np.ndarray, n_joints: int) -> tuple[n
     """Checked parents ``[J]`` and the joints grouped by depth in the tree (roots first)."""
     parents = tuple(int(p) for p in np.asarray(parents).reshape(-1))
     if len(parents) != n_joints:
-        raise ValueError(f"parents has {len(parents)} entries, expected one per joint ({n_joints})")
+        raise SmlibError(f"parents has {len(parents)} entries, expected one per joint ({n_joints})")
     return _levels_of(parents)
 
 
@@ -34,7 +35,7 @@ def _levels_of(parents: tuple[int, ...]) -> tuple[np.ndarray, list[np.ndarray]]:
     depth = np.zeros(len(parents), dtype=np.int64)
     for j, p in enumerate(parents):
         if not -1 <= p < j:
-            raise ValueError(f"parents[{j}] = {p}: expected -1 (root) or an earlier joint index (< {j})")
+            raise SmlibError(f"parents[{j}] = {p}: expected -1 (root) or an earlier joint index (< {j})")
         depth[j] = 0 if p < 0 else depth[p] + 1
     levels = [np.nonzero(depth == d)[0] for d in range(depth.max() + 1)] if parents else []
     return np.asarray(parents, dtype=np.int64), levels

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from smlib.config import budget
-from smlib.diffusion import DEFAULT_CLIP_X0, ClassifierFreeGuidance, SampleResult
+from smlib.diffusion import DEFAULT_CLIP_X0, SAMPLERS, ClassifierFreeGuidance, SampleResult
 from smlib.errors import DataError, SmlibError
 from smlib.files import atomic_write
 from smlib.editing import METHODS, check_length, load_clip, transfer  # noqa: F401  (transfer lived here)
@@ -36,7 +36,6 @@ from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run, load_run, pretrained_checkpoint
 from smlib.xia import CONTENTS, STYLES, Labels, grid_labels, parse_clip_name, parse_labels  # noqa: F401
 
-SAMPLERS = ("ddim", "ddpm")
 
 
 def default_checkpoint() -> Path:

@@ -18,10 +18,11 @@ from smlib.cli import main
 from smlib.data import PreparedData, load_dataset
 from smlib.errors import CheckpointError, SmlibError
 from smlib.evaluate import fid
+from smlib.diffusion import Diffusion
 from smlib.models import Denoiser
 from smlib.train import active_terms, load_checkpoint
 
-ALL_TERMS = ["noise", "root", "foot", "velocity", "acceleration", "adversarial"]
+ALL_TERMS = ["noise", "root", "foot", "velocity", "acceleration", "foot_skate", "adversarial"]
 
 
 def flat(values: dict, prefix: str = "") -> dict:
@@ -46,13 +47,14 @@ def config_changes(name: str) -> dict:
 
 def test_each_variant_changes_exactly_its_part_of_the_full_model():
     assert list(A.VARIANTS) == ["full", "no_foot", "no_root", "no_physical", "no_disc", "ddpm", "findlay"]
+    assert list(A.VARIANTS) == list(losses.ABLATIONS)  # the table's rows are exactly the switch sets
     assert active_terms(A.variant_config("full", "cpu")) == ALL_TERMS
     assert config_changes("no_foot") == {"losses.use_foot": False}
     assert config_changes("no_root") == {"losses.use_root": False}
     assert config_changes("no_physical") == {"losses.use_physical": False}
     assert config_changes("no_disc") == {"losses.use_discriminator": False}
     for name, dropped in [("no_foot", {"foot"}), ("no_root", {"root"}), ("no_disc", {"adversarial"}),
-                          ("no_physical", {"velocity", "acceleration"})]:
+                          ("no_physical", {"velocity", "acceleration", "foot_skate"})]:
         assert active_terms(A.variant_config(name, "cpu")) == [t for t in ALL_TERMS if t not in dropped]
 
     ddpm = A.variant_config("ddpm", "cpu")  # plain DDPM: no heads, no discriminator, noise loss only
@@ -70,7 +72,8 @@ def test_each_variant_changes_exactly_its_part_of_the_full_model():
 def test_findlay_is_a_simpler_network_without_any_attention():
     findlay, ddpm = A.variant_config("findlay", "cpu"), A.variant_config("ddpm", "cpu")
     assert not findlay.model.mid_attention and findlay.model.attention_levels == ()
-    sizes = [sum(p.numel() for p in Denoiser(cfg.model).parameters()) for cfg in (findlay, ddpm)]
+    sizes = [sum(p.numel() for p in Denoiser(cfg.model, Diffusion(cfg.schedule, cfg.num_timesteps)).parameters())
+             for cfg in (findlay, ddpm)]
     assert sizes[0] < sizes[1]
 
 

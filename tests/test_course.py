@@ -88,7 +88,6 @@ def test_cli_writes_student_copies(tmp_path):
 # The course as a teacher uses it: nbgrader, student copies, the real notebooks
 # ----------------------------------------------------------------------------------------------
 
-import os
 import shutil
 from pathlib import Path
 
