@@ -199,7 +199,7 @@ class Inpainting:
     Lugmayr et al. 2022). ``resample > 0`` is RePaint's resampling: each step is redone that many
     more times after noising its result back up to the previous level, which lets the unknown
     part harmonise with the known part (one network call per repeat). The returned sample
-    equals ``known`` exactly where the mask is 1. Taught in notebooks/06, section 6.
+    equals ``known`` exactly where the mask is 1. Taught in notebooks/06, section 4.
     """
 
     known: Tensor
@@ -332,7 +332,7 @@ class Diffusion:
         """``(mean, variance)`` of ``q(x_{t-1} | x_t, x_0)``; the variance is ``[B, 1, ..]`` (or a scalar).
 
         ``mean = coef1_t x_0 + coef2_t x_t``, ``variance = beta_t (1 - alpha_bar_{t-1}) / (1 - alpha_bar_t)``
-        (derived by completing the square in notebooks/02, section 2).
+        (derived by completing the square in notebooks/02, section 3).
         """
         mean = self.gather("posterior_mean_coef1", t, x_t) * x0 + self.gather("posterior_mean_coef2", t, x_t) * x_t
         return mean, self.gather("posterior_variance", t, x_t)
@@ -392,7 +392,7 @@ class Diffusion:
         ``q(x_{t-1} | x_t, x0_hat)`` and ``sigma_t^2 = beta_t`` (``variance="beta"``, the paper's) or
         the posterior variance (``"posterior"``); at ``t = 0`` there is no noise and the result is
         ``x0_hat``. With ``x0_hat`` from Eq. 8 the mean is Eq. 3's
-        ``(x_t - beta_t / sqrt(1 - alpha_bar_t) eps) / sqrt(alpha_t)``. Taught in notebooks/02, section 3.
+        ``(x_t - beta_t / sqrt(1 - alpha_bar_t) eps) / sqrt(alpha_t)``. Taught in notebooks/02, section 4.
         """
         if t == 0:
             return x0_hat
@@ -407,7 +407,7 @@ class Diffusion:
         ``eps_hat = (x_t - sqrt(alpha_bar_t) x0_hat) / sqrt(1 - alpha_bar_t)`` is the noise that
         ``x0_hat`` implies, ``sigma = eta sqrt((1 - alpha_bar_s) / (1 - alpha_bar_t)) sqrt(1 - alpha_bar_t / alpha_bar_s)``,
         ``x_s = sqrt(alpha_bar_s) x0_hat + sqrt(1 - alpha_bar_s - sigma^2) eps_hat + sigma z``.
-        ``eta = 0`` is deterministic. Taught in notebooks/02, section 4.
+        ``eta = 0`` is deterministic. Taught in notebooks/02, section 5.
         """
         alpha_bar = self._alpha_bar[t]
         alpha_bar_next = self._alpha_bar[t_next] if t_next is not None else 1.0
@@ -583,7 +583,7 @@ class Diffusion:
         With ``source`` (the source clip's labels, e.g. ``dict(style=s, content=c)``) the clip is
         instead DDIM-inverted under the source labels up to ``t0`` (deterministic, ``sampler="ddim"``)
         and regenerated under the target labels: with ``t0=1.0`` and the same labels it reconstructs
-        (``refine`` as in ``ddim_invert``). Taught in notebooks/06, section 3.
+        (``refine`` as in ``ddim_invert``). Taught in notebooks/06, section 5.
         """
         start = self.start_step(t0)
         if sampler == "ddpm":
@@ -608,7 +608,7 @@ def drop_labels(style: Tensor, content: Tensor, p_style: float, p_content: float
                 generator: torch.Generator | None, null_style: int, null_content: int) -> tuple[Tensor, Tensor]:
     """Training-time conditioning dropout: each label becomes its null label with probability ``p``.
 
-    Taught in notebooks/02, section 6.
+    Taught in notebooks/02, section 7.
     """
     for name, p in (("p_style", p_style), ("p_content", p_content)):
         if not 0.0 <= p <= 1.0:
@@ -636,7 +636,7 @@ class ClassifierFreeGuidance(nn.Module):
     branches with a nonzero scale go through the model as one batch; with both scales 0 this is
     exactly the conditional model. Guidance is linear, so it is the same in eps, x0 or v form;
     ride-along heads come from the conditional branch. The null labels default to the model's
-    own (``null_labels``). Taught in notebooks/02, section 6.
+    own (``null_labels``). Taught in notebooks/02, section 7.
     """
 
     def __init__(self, model: Any, style_scale: float = 0.0, content_scale: float = 0.0,

@@ -151,7 +151,7 @@ def denoising_error(run: Run, windows: WindowSet, timesteps: Any = (0, 10, 25, 5
     of ``x0_hat - x0`` over the diffused channels, in z-score units) and ``input_noise [K]``
     (``sqrt(1 - alpha_bar_t)``, the RMS error of the noisy input itself, up to the ``a`` scale):
     an estimate that improves on what it was given has ``error < input_noise``. Taught in
-    notebooks/03, section 4.
+    notebooks/03, section 6.
     """
     x0, _ = run.encode(windows.windows)
     noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(seed)).to(x0.device)
@@ -416,7 +416,7 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
     Returns the classifiers' accuracy on the real source clips (``*_accuracy_real``, the ceiling),
     ``rows`` (one per method and t0, means over clips and styles, and the same for the
     results whose style is the source's own: ``same_*``) and ``clips`` (every result). Taught in
-    notebooks/06, section 9.
+    notebooks/06, section 11.
     """
     from smlib.editing import transfer
     from smlib.features import foot_contacts

@@ -41,7 +41,7 @@ def noise_loss(pred: Tensor, target: Tensor, mask: Tensor | None = None, weight:
     ``1 / c_out^2`` (``Denoiser.loss_weight``) turns its x0 error into the error of the network's
     own output. ``mask`` (broadcastable to ``pred``, e.g. ``[B, 1, T]`` for padded frames) keeps
     the elements where it is nonzero; the mean is over the kept elements only.
-    Taught in notebooks/04, section 1.
+    Taught in notebooks/04, section 7.
     """
     _same_shape(pred, target, "noise_loss")
     squared = (pred - target).square()
@@ -120,7 +120,7 @@ def foot_skate_loss(feet: Tensor, contacts: Tensor, weight: Tensor | None = None
     from frame t-1 to t counts where the clip has the foot down at both frames; the mean is over
     those steps (BVH units^2 per frame^2). ``weight [B]`` scales each clip (the trainer's
     alpha_bar_t). Not in the paper: it ties the legs to the root head's path, which Eqs. 5-6
-    train apart (decision D10). Taught in notebooks/04, section 3c.
+    train apart (decision D10). Taught in notebooks/04, section 4.
     """
     if feet.shape[-2:] != (4, 3) or contacts.shape != (feet.shape[0], 4, feet.shape[1]):
         raise SmlibError(f"foot_skate_loss: feet {tuple(feet.shape)} must be [B, T, 4, 3] and contacts "

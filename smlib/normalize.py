@@ -231,7 +231,7 @@ class Normalizer:
         them frame by frame adds independent per-frame errors, and real root motion is smooth to
         a few thousandths of its spread. The steps carry the motion; ``root`` only its place:
         the facing is turned to the circular mean of ``root``'s yaw minus the path's, then the
-        position is shifted to the mean of ``root``'s. Taught in notebooks/03, section 3.
+        position is shifted to the mean of ``root``'s. Taught in notebooks/03, section 7.
         """
         raw = self.root_raw(root)
         steps = velocity * self._step_std(velocity, frame)

@@ -189,7 +189,7 @@ class Run:
 
         Both are z-scores, float32 on the run's device. The quaternion signs are chosen the way
         the training windows' were (``quaternion_signs``), so a real clip looks to the model like
-        the clips it learned from. Taught in notebooks/06, section 3.
+        the clips it learned from. Taught in notebooks/06, section 5.
         """
         raw = np.asarray(features.detach().cpu() if isinstance(features, torch.Tensor) else features, np.float64)
         if raw.ndim == 2:

@@ -2,7 +2,7 @@
 
 Samplers, guidance and inpainting can be checked against it (its samples must reproduce the
 mixture), and notebooks/02 uses it to show what reverse diffusion does before any network is
-trained. Taught in notebooks/02, section 1.
+trained. Taught in notebooks/02, section 2.
 """
 
 from __future__ import annotations

@@ -34,15 +34,15 @@ HEADING = re.compile(r"^#{2,3}\s+(\d+[a-z]?)[.\s]", re.M)
 
 
 def _sections(path: Path) -> dict[str, str]:
-    """Section number -> the text of its cells, from each ``## K.`` heading to the next."""
+    """Section number -> the text of its cells, from each ``## K.`` heading line to the next."""
     sections, current = {}, None
     for cell in json.loads(path.read_text(encoding="utf-8"))["cells"]:
-        text = "".join(cell["source"])
-        match = HEADING.search(text) if cell["cell_type"] == "markdown" else None
-        if match:
-            current = match.group(1)
-        if current is not None:
-            sections[current] = sections.get(current, "") + "\n" + text
+        for line in "".join(cell["source"]).splitlines():
+            match = HEADING.match(line) if cell["cell_type"] == "markdown" else None
+            if match:
+                current = match.group(1)
+            if current is not None:
+                sections[current] = sections.get(current, "") + "\n" + line
     return sections
 
 
@@ -71,3 +71,14 @@ def test_taught_in_references_name_a_section_that_uses_the_function(owner, noteb
     assert section in sections, f"{owner}: {path.name} has no section {section} (has {sorted(sections)})"
     name = owner.split(".")[-1]
     assert name in sections[section], f"{owner}: section {section} of {path.name} does not mention {name}"
+
+
+def test_the_paper_maps_notebook_sections_exist():
+    text = (Path(__file__).resolve().parent.parent / "docs" / "paper_map.md").read_text(encoding="utf-8")
+    references = re.findall(r"notebook (\d\d) sections? (\d+[a-z]?)(?: and (\d+[a-z]?))?", text)
+    assert references
+    for notebook, *numbers in references:
+        (path,) = [p for p in NOTEBOOKS if p.name.startswith(notebook)]
+        sections = _sections(path)
+        for number in filter(None, numbers):
+            assert number in sections, f"docs/paper_map.md: {path.name} has no section {number}"
