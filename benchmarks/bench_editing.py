@@ -10,10 +10,11 @@ following walks the path in the clip's style and content: the result's root is t
 so what is measured is how well the pose keeps pace with it: the path the root head would have
 taken on its own (``keep_path=False``, from the same start) against the given one, and the
 skating before and after ``postprocess.remove_foot_skating``, against the source's. In-betweening keeps the first
-and last ``--keep`` frames and fills the rest; the jitter near the two joins is compared with the
-source's jitter at the same frames. Long clips (``--seconds`` s, every style, walking) are
-chained 64-frame windows; their seams' jitter is compared with the jitter elsewhere, and each
-32-frame window's style accuracy and jitter with those of 32-frame samples.
+and last ``--keep`` frames and fills the rest; the worst frame near the two joins
+(``metrics.seam_peaks``) is compared with the source's at the same frames. Long clips
+(``--seconds`` s, every style, walking) are chained 64-frame windows; the worst frame near their
+seams is compared with the worst frame of spans elsewhere, and each 32-frame window's style
+accuracy and jitter with those of 32-frame samples.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from smlib.data import load_dataset  # noqa: E402
 from smlib.editing import follow_path, generate_long, inbetween, root_of, transfer  # noqa: E402
 from smlib.evaluate import clip_predictions, jsonable  # noqa: E402
 from smlib.features import foot_contacts  # noqa: E402
-from smlib.metrics import FPS, foot_skating, jitter, joint_positions, seam_jitter  # noqa: E402
+from smlib.metrics import FPS, foot_skating, jitter, joint_positions, seam_peaks  # noqa: E402
 from smlib.postprocess import remove_foot_skating  # noqa: E402
 from smlib.recipe import FINAL_TIMESTEP  # noqa: E402
 from smlib.runs import load_run  # noqa: E402
@@ -113,10 +114,18 @@ def measure_drawn_paths(run, guidances, seed) -> list[dict]:
     return rows
 
 
+def ground_speed(features: np.ndarray) -> np.ndarray:
+    """Per-frame ground speed ``[T - 1]`` (units per frame) of a clip ``[T, 132]``."""
+    return np.linalg.norm(np.diff(root_of(features)[:, [0, 2]], axis=0), axis=1)
+
+
 def measure_inbetween(run, data, indices, keep, resamples, seed) -> list[dict]:
+    """The kept frames are the source's by construction (``inbetween`` copies them; a test checks
+    it); what is measured is the join, by its worst frame (``seam_peaks``), and the filled
+    frames' walking speed against the source's over the same frames."""
     rows = []
     for resample in resamples:
-        exact, joins, real_joins = [], [], []
+        joins, real_joins, speed_error, speed = [], [], [], []
         for i in indices:
             source = data.clips[i]
             T = len(source)
@@ -124,17 +133,19 @@ def measure_inbetween(run, data, indices, keep, resamples, seed) -> list[dict]:
                 continue
             out = inbetween(run, source, keep, keep, int(data.clip_styles[i]), int(data.clip_contents[i]),
                             resample=resample, seed=seed)[0]
-            kept = np.r_[0:keep, T - keep:T]
-            exact.append(float(np.abs(out[kept] - source[kept]).max()))
             seams = [keep, T - keep]
-            joins.append(seam_jitter(joint_positions(out[None]), seams)[0])
-            real_joins.append(seam_jitter(joint_positions(source[None]), seams)[0])
-        rows.append({"resample": resample, "n": len(exact), "keep": keep, "kept_max_error": float(np.max(exact)),
-                     "join_jitter": float(np.mean(joins)), "join_jitter_real": float(np.mean(real_joins)),
-                     "join_jitter_ratio": float(np.mean(joins) / np.mean(real_joins))})
-        print(f"in-betweening, resample {resample}: kept frames max error {rows[-1]['kept_max_error']:.1e}, "
-              f"join jitter {rows[-1]['join_jitter']:.1f} vs real {rows[-1]['join_jitter_real']:.1f} "
-              f"({rows[-1]['join_jitter_ratio']:.2f}x)")
+            joins.append(seam_peaks(joint_positions(out[None]), seams)[0])
+            real_joins.append(seam_peaks(joint_positions(source[None]), seams)[0])
+            gap = slice(keep - 1, T - keep)
+            speed_error.append(float(np.abs(ground_speed(out)[gap] - ground_speed(source)[gap]).mean()))
+            speed.append(float(ground_speed(source)[gap].mean()))
+        rows.append({"resample": resample, "n": len(joins), "keep": keep,
+                     "join_peak": float(np.mean(joins)), "join_peak_real": float(np.mean(real_joins)),
+                     "join_peak_ratio": float(np.mean(joins) / np.mean(real_joins)),
+                     "gap_speed_error": float(np.mean(speed_error)), "gap_speed_real": float(np.mean(speed))})
+        print(f"in-betweening, resample {resample}: worst frame at the joins {rows[-1]['join_peak']:.1f} vs real "
+              f"{rows[-1]['join_peak_real']:.1f} ({rows[-1]['join_peak_ratio']:.2f}x); speed between the joins off by "
+              f"{rows[-1]['gap_speed_error']:.3f} units/frame (real speed {rows[-1]['gap_speed_real']:.3f})")
     return rows
 
 
@@ -143,7 +154,7 @@ def measure_long(run, classifiers, seconds, seed) -> dict:
     walk = CONTENTS.index("walk")
     long = [generate_long(run, s, walk, n_frames, seed=seed + s) for s in range(len(STYLES))]
     features = np.concatenate([c.features for c in long])  # [8, T, 132]
-    at_seams, elsewhere = seam_jitter(joint_positions(features), long[0].seams)
+    at_seams, elsewhere = seam_peaks(joint_positions(features), long[0].seams)
     windows = [features[s, a:a + 32] for s in range(len(STYLES)) for a in range(0, n_frames - 31, 32)]
     labels = np.repeat(np.arange(len(STYLES)), len(windows) // len(STYLES))
     _, predicted = clip_predictions(classifiers, windows)
@@ -155,13 +166,13 @@ def measure_long(run, classifiers, seconds, seed) -> dict:
         short.append(run.decode(result))
     short = np.concatenate(short)
     _, predicted_short = clip_predictions(classifiers, list(short))
-    out = {"seconds": seconds, "n_frames": n_frames, "seams": long[0].seams, "seam_jitter": at_seams,
-           "jitter_elsewhere": elsewhere, "seam_ratio": at_seams / elsewhere,
+    out = {"seconds": seconds, "n_frames": n_frames, "seams": long[0].seams, "seam_peak": at_seams,
+           "peak_elsewhere": elsewhere, "seam_ratio": at_seams / elsewhere,
            "window_style_accuracy": float((predicted == labels).mean()),
            "window_jitter": jitter(joint_positions(np.stack(windows))),
            "short_style_accuracy": float((predicted_short == labels).mean()),
            "short_jitter": jitter(joint_positions(short))}
-    print(f"long clips ({seconds} s): seam jitter {at_seams:.1f} vs {elsewhere:.1f} elsewhere "
+    print(f"long clips ({seconds} s): worst frame at the seams {at_seams:.1f} vs {elsewhere:.1f} for spans elsewhere "
           f"({out['seam_ratio']:.2f}x); 32-frame windows: style accuracy {out['window_style_accuracy']:.3f} "
           f"(32-frame samples {out['short_style_accuracy']:.3f}), jitter {out['window_jitter']:.1f} "
           f"(32-frame samples {out['short_jitter']:.1f})")

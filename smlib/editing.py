@@ -53,10 +53,11 @@ def load_clip(clip: Any) -> tuple[np.ndarray, int | None, int | None]:
     """Raw features ``[T, 132]`` at 30 fps of a BVH path, a ``Motion`` or a feature array, with the
     style and content labels its file name tells (None when it does not).
 
-    A BVH file must exist and be on the 31-joint CMU skeleton of the Xia data; other frame
-    rates are resampled to the nearest whole step to 30 fps.
+    A BVH file must exist and be on the 31-joint CMU skeleton of the Xia data, at 30 fps or a
+    whole multiple of it (120 fps files keep every 4th frame); another rate is refused.
     """
     style = content = None
+    where = str(clip) if isinstance(clip, (str, Path)) else "the clip"
     if isinstance(clip, (str, Path)):
         path = Path(clip)
         if not path.is_file():
@@ -68,7 +69,11 @@ def load_clip(clip: Any) -> tuple[np.ndarray, int | None, int | None]:
             pass
         clip = read_bvh(path)
     if isinstance(clip, Motion):  # motion_to_features names the joints expected on another skeleton
-        step = max(1, round((1 / 30) / clip.frame_time))
+        ratio = (1 / 30) / clip.frame_time
+        step = round(ratio)
+        if step < 1 or abs(ratio - step) > 0.02 * step:
+            raise DataError(f"{where}: frame time {clip.frame_time:.6g} s "
+                            f"({1 / clip.frame_time:.4g} fps); expected 30 fps or a whole multiple of it (60, 120)")
         return motion_to_features(clip, downsample=step), style, content
     features = clip.detach().cpu().numpy() if isinstance(clip, torch.Tensor) else np.asarray(clip, np.float64)
     if features.ndim != 2 or features.shape[1] != N_FEATURES:
@@ -217,6 +222,14 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
 
 
 # ----------------------------------------------------------------------------------- paths
+def _is_number_row(line: str) -> bool:
+    try:
+        [float(cell) for cell in line.split(",")]
+    except ValueError:
+        return False
+    return True
+
+
 def read_path(path: Any) -> np.ndarray:
     """A root path ``[T, 2 | 3]`` (x, z and optionally yaw in radians) from a BVH (its root is used),
     a ``.npy`` / ``.csv`` file of those columns, or an array.
@@ -236,7 +249,7 @@ def read_path(path: Any) -> np.ndarray:
             values = np.load(file, allow_pickle=False)
         elif file.suffix.lower() == ".csv":
             text = file.read_text().strip().splitlines()
-            has_header = text and any(c.isalpha() for c in text[0].replace("e", "").replace("E", ""))
+            has_header = bool(text) and not _is_number_row(text[0])
             try:
                 values = np.loadtxt(text[1:] if has_header else text, delimiter=",", ndmin=2)
             except ValueError as error:
@@ -357,9 +370,11 @@ def smooth_joins(x: Tensor, frame_mask: Tensor, span: int = JOIN_SPAN) -> Tensor
         g0 = x[..., first]
         g1 = x[..., first + direction] if gap > 1 else g0
         k0 = x[..., edge]
-        k1 = x[..., edge - direction] if 0 <= edge - direction < T and known[edge - direction] else k0
         position = k0 - (2 * g0 - g1)
-        velocity = (k0 - k1) - (g1 - g0)
+        if 0 <= edge - direction < T and known[edge - direction]:
+            velocity = (k0 - x[..., edge - direction]) - (g1 - g0)
+        else:  # a single known frame tells no velocity: keep the generated one
+            velocity = torch.zeros_like(k0)
         steps = torch.arange(1, gap + 1, dtype=x.dtype, device=x.device)
         offset = (position[..., None] + velocity[..., None] * steps) * _fade(gap, min(span, gap + 1), x)
         out[..., frames] += offset
@@ -385,16 +400,24 @@ def _frame_mask(n_frames: int, keep_start: int, keep_end: int, like: Tensor) -> 
     return mask
 
 
+def _turn_ground(ground: np.ndarray, turn: np.ndarray) -> np.ndarray:
+    """Ground vectors ``[B, T, 2]`` (x, z) turned by ``turn [B]`` radians of yaw (yaw = atan2(f_x, f_z))."""
+    cos, sin = np.cos(turn)[:, None], np.sin(turn)[:, None]
+    return np.stack([ground[..., 0] * cos + ground[..., 1] * sin, -ground[..., 0] * sin + ground[..., 1] * cos], -1)
+
+
 def _join_roots(generated: np.ndarray, source: np.ndarray, keep_start: int, keep_end: int) -> np.ndarray:
-    """The generated root ``[B, T, 4]`` between the kept frames, moved so it meets the source's root at
-    both joins: the path is anchored at the last kept start frame, and what it misses at the
-    first kept end frame is spread over the frames between along a smoothstep (no jolt in speed
-    at either join)."""
+    """The generated root ``[B, T, 4]`` between the kept frames, moved and turned so it meets the
+    source's root at both joins: the path is anchored at the last kept start frame and turned to
+    its facing, and what it misses at the first kept end frame is spread over the frames between
+    along a smoothstep (no jolt in speed at either join)."""
     out = np.array(generated, dtype=np.float64)
     T = out.shape[1]
     a, b = keep_start - 1, T - keep_end  # the last kept frame before the gap, the first after it
     steps = np.diff(out, axis=1)
     steps[..., 3] = _wrap_angle(steps[..., 3])
+    turn = _wrap_angle(source[a, 3] - out[:, a, 3])  # [B]: the generated facing onto the source's
+    steps[..., [0, 2]] = _turn_ground(steps[..., [0, 2]], turn)
     gap = np.cumsum(steps[:, a:b], axis=1)  # [B, b - a, 4] displacement from frame a
     start = source[None, a]
     if keep_end:
@@ -466,7 +489,7 @@ class LongClip:
 @torch.no_grad()
 def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int = 1, window: int = 64,
                   overlap: int = 16, sampling_steps: int = 50, resample: int = 0, seed: int = 0,
-                  join_span: int = JOIN_SPAN, final_timestep: int = FINAL_TIMESTEP,
+                  trim: int = 4, join_span: int = JOIN_SPAN, final_timestep: int = FINAL_TIMESTEP,
                   clip_x0: Any = DEFAULT_CLIP_X0) -> LongClip:
     """Clips of any length by outpainting: ``window``-frame pieces, each one's first ``overlap``
     frames held to the previous piece's last (``Inpainting``), the root integrated across them.
@@ -474,11 +497,15 @@ def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int =
     One window at a time keeps self-attention to the span it was trained near; the overlap
     carries pose and velocity across each join and ``smooth_joins`` removes what is left of the
     jolt, so the seams do not show (``metrics.seam_jitter``; ``benchmarks/bench_editing.py``).
+    The last ``trim`` frames of every window but the last are dropped before the next one
+    continues: a window's edge frames are the least sure the model makes.
     """
     check_length(run, int(n_frames), "the clip")
     check_length(run, int(window), "the window")
     if not 0 < overlap < window:
         raise SmlibError(f"overlap={overlap}; expected 0 < overlap < window ({window})")
+    if not 0 <= trim < window - overlap:
+        raise SmlibError(f"trim={trim}; expected 0 <= trim < window - overlap ({window - overlap})")
     (style_id,) = parse_labels(style, STYLES, "style")
     (content_id,) = parse_labels(content, CONTENTS, "content")
     device = run.device
@@ -494,7 +521,7 @@ def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int =
         inpaint = None
         if previous is not None:
             known = torch.zeros_like(x_T)
-            known[..., :overlap] = previous.x0[..., -overlap:]
+            known[..., :overlap] = previous[..., -overlap:]
             inpaint = Inpainting(known, _frame_mask(length, overlap, 0, known), resample)
         result = run.diffusion.ddim_sample(run.model, x_T=x_T, sampling_steps=sampling_steps, clip_x0=clip_x0,
                                            inpaint=inpaint, generator=generator, final_timestep=final_timestep,
@@ -502,19 +529,21 @@ def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int =
         if inpaint is not None:
             result.x0 = smooth_joins(result.x0, inpaint.mask, join_span)
         raw = run.decode(result)
+        new = length if previous is None else length - overlap
+        keep = length if done + new >= n_frames else length - trim  # a window's last frames are its worst
         if previous is None:
-            pieces.append(raw)
-            done = length
+            pieces.append(raw[:, :keep])
+            done = keep
         else:
             joined = _continue_root(pieces, raw, overlap)
             before = np.concatenate(pieces, axis=1)[:, -overlap:]
             root = np.concatenate([root_of(before), root_of(joined)[:, overlap:]], axis=1)
             known = np.r_[np.ones(overlap), np.zeros(length - overlap)]
             joined[:, overlap:, ROOT_CHANNELS] = smooth_root_joins(root, known, join_span)[:, overlap:]
-            pieces.append(joined[:, overlap:])
+            pieces.append(joined[:, overlap:keep])
             seams.append(done)
-            done += length - overlap
-        previous = result
+            done += keep - overlap
+        previous = result.x0[..., :keep]
     features = np.concatenate(pieces, axis=1)[:, :n_frames]
     return LongClip(features, [s for s in seams if s < n_frames])
 
@@ -526,12 +555,10 @@ def _continue_root(pieces: list[np.ndarray], raw: np.ndarray, overlap: int) -> n
     turn = _wrap_angle(anchor[:, 3] - start[:, 3])  # [n]
     out = np.array(raw)
     root = root_of(out).copy()
-    ground = root[..., [0, 2]] - start[:, None, [0, 2]]  # relative to the anchored frame
-    cos, sin = np.cos(turn)[:, None], np.sin(turn)[:, None]
-    # turning the facing by `turn` (yaw = atan2(f_x, f_z)) turns world vectors the same way
-    x = ground[..., 0] * cos + ground[..., 1] * sin
-    z = -ground[..., 0] * sin + ground[..., 1] * cos
-    root[..., 0], root[..., 2] = x + anchor[:, None, 0], z + anchor[:, None, 2]
+    # turning the facing by `turn` turns the path's world vectors the same way
+    ground = _turn_ground(root[..., [0, 2]] - start[:, None, [0, 2]], turn)
+    root[..., 0], root[..., 2] = ground[..., 0] + anchor[:, None, 0], ground[..., 1] + anchor[:, None, 2]
+    root[..., 1] += anchor[:, None, 1] - start[:, None, 1]
     root[..., 3] = _wrap_angle(root[..., 3] + turn[:, None])
     out[..., ROOT_CHANNELS] = root
     return out

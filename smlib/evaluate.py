@@ -385,16 +385,29 @@ def clip_predictions(classifiers: Classifiers, clips: list[np.ndarray]) -> tuple
                  for p in probabilities)
 
 
-def _second_take(data: PreparedData, index: int) -> np.ndarray | None:
-    """Another take of clip ``index``'s motion (same style and file index), if the data has one."""
+def _other_takes(data: PreparedData, index: int) -> list[np.ndarray]:
+    """The other takes of clip ``index``'s motion (same style and file index) in the data."""
     from smlib.xia import parse_clip_name
 
     name = parse_clip_name(data.clip_names[index] + ".bvh")
-    for other, stem in enumerate(data.clip_names):
-        clip = parse_clip_name(stem + ".bvh")
-        if other != index and (clip.style, clip.file_index) == (name.style, name.file_index):
-            return data.clips[other]
-    return None
+    return [data.clips[other] for other, stem in enumerate(data.clip_names)
+            if other != index and (parse_clip_name(stem + ".bvh").style, parse_clip_name(stem + ".bvh").file_index)
+            == (name.style, name.file_index)]
+
+
+def _contact_floor(data: PreparedData, indices: np.ndarray, index: int, cleanup: bool) -> float:
+    """Contact F1 against clip ``index``'s contacts of *another* clip of the split given those
+    contacts (and cleaned up): what ``keep_contacts`` scores with no transfer at all."""
+    from smlib.metrics import contact_f1
+    from smlib.postprocess import remove_foot_skating
+
+    other = data.clips[indices[(list(indices).index(index) + 1) % len(indices)]]
+    source = data.clips[index]
+    n = min(len(other), len(source))
+    given = np.array(other[:n])
+    given[:, CONTACT_CHANNELS] = source[:n, CONTACT_CHANNELS]
+    positions = remove_foot_skating(given).world_positions() if cleanup else joint_positions(given[None])[0]
+    return contact_f1(foot_contacts(positions), source[:n, CONTACT_CHANNELS])
 
 
 def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | str | Path | None = None,
@@ -407,12 +420,15 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
     For each result, next to its source: the target-style and content accuracy of the project's
     classifiers (``clip_predictions``), the F1 of its foot-contact frames (found from its joint
     positions by the data's rule) against the source's, the mean distance of its ground path to
-    the source's, and its pose distance to the source (``metrics.pose_distance``) with, where the
-    data has a second take of the same motion, that distance divided by the two real takes'; and
-    its foot skating (``metrics.foot_skating``) next to the source's. ``guidance``, ``keep_root``,
+    the source's, and its pose distance to the source (``metrics.aligned_pose_distance``) with,
+    where the data has other takes of the same motion, that distance divided by the distance of
+    the closest other take (each at its best time shift); and its foot skating
+    (``metrics.foot_skating``) next to the source's. ``guidance``, ``keep_root``,
     ``root_guidance`` and ``keep_contacts`` are ``editing.transfer``'s; with ``cleanup`` the
     contacts and skating are those of the result after ``postprocess.remove_foot_skating`` (what an
-    animator exports), the pose distance that of the network's output.
+    animator exports), the pose distance that of the network's output. With ``keep_contacts``,
+    ``contact_f1_floor`` is what the same contacts and clean-up give another clip of the split:
+    the agreement that comes from the contacts alone.
     Returns the classifiers' accuracy on the real source clips (``*_accuracy_real``, the ceiling),
     ``rows`` (one per method and t0, means over clips and styles, and the same for the
     results whose style is the source's own: ``same_*``) and ``clips`` (every result). Taught in
@@ -420,7 +436,7 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
     """
     from smlib.editing import transfer
     from smlib.features import foot_contacts
-    from smlib.metrics import contact_f1, pose_distance, root_path_error
+    from smlib.metrics import aligned_pose_distance, contact_f1, root_path_error
     from smlib.postprocess import remove_foot_skating
     from smlib.xia import STYLES
 
@@ -437,8 +453,8 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
         if len(source) < 2 * run.config.model.time_multiple:
             continue
         style, content = int(data.clip_styles[index]), int(data.clip_contents[index])
-        other = _second_take(data, index)
-        takes = pose_distance(source, other) if other is not None else float("nan")
+        takes = min((aligned_pose_distance(source, take) for take in _other_takes(data, index)), default=float("nan"))
+        floor = _contact_floor(data, indices, index, cleanup) if keep_contacts else float("nan")
         source_positions = joint_positions(source[None])[0]
         source_skating = foot_skating(source_positions, foot_contacts(source_positions))
         for method in methods:
@@ -451,7 +467,7 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
                              else joint_positions(out))
                 contacts = [foot_contacts(p) for p in positions]
                 for target, result in enumerate(out):
-                    distance = pose_distance(result, source)
+                    distance = aligned_pose_distance(result, source)
                     records.append({
                         "clip": data.clip_names[index], "method": method, "t0": t0, "style": STYLES[target],
                         "same_style": target == style, "style_correct": bool(predicted_style[target] == target),
@@ -460,7 +476,7 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
                         "root_path_error": root_path_error(result, source), "pose_distance": distance,
                         "pose_distance_takes": takes, "pose_ratio": distance / takes if takes > 0 else float("nan"),
                         "foot_skating": foot_skating(positions[target], contacts[target]),
-                        "foot_skating_source": source_skating,
+                        "foot_skating_source": source_skating, "contact_f1_floor": floor,
                     })
     rows = []
     for method in methods:
@@ -472,7 +488,8 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
                 for key, value in (("style_accuracy", "style_correct"), ("content_accuracy", "content_correct"),
                                    ("contact_f1", "contact_f1"), ("root_path_error", "root_path_error"),
                                    ("pose_distance", "pose_distance"), ("pose_ratio", "pose_ratio"),
-                                   ("foot_skating", "foot_skating"), ("foot_skating_source", "foot_skating_source")):
+                                   ("foot_skating", "foot_skating"), ("foot_skating_source", "foot_skating_source"),
+                                   ("contact_f1_floor", "contact_f1_floor")):
                     values = np.array([float(r[value]) for r in group])
                     row[prefix + key] = float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
             rows.append(row)
@@ -489,6 +506,8 @@ def format_transfer(result: dict[str, Any]) -> str:
     """The rows of ``evaluate_transfer`` as a text table."""
     keys = ("style_accuracy", "content_accuracy", "contact_f1", "root_path_error", "pose_distance", "pose_ratio",
             "same_pose_distance", "same_pose_ratio", "foot_skating", "foot_skating_source")
+    if result.get("keep_contacts"):
+        keys += ("contact_f1_floor",)
     lines = [f"{'method':10} {'t0':>5} " + " ".join(f"{k:>18}" for k in keys)]
     for row in result["rows"]:
         cells = " ".join(f"{row[k]:18.3f}" if row.get(k) is not None else f"{'n/a':>18}" for k in keys)

@@ -328,6 +328,22 @@ def pose_distance(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(pa - pb, axis=-1).mean())
 
 
+def aligned_pose_distance(a: np.ndarray, b: np.ndarray, max_shift: int = 20) -> float:
+    """``pose_distance`` of two clips ``[T, 132]`` at the time shift (at most ``max_shift`` frames
+    either way) that brings them closest, over the frames they then share (at least half of the
+    shorter clip). Two takes of one motion rarely start in step; a clip and its own edit do."""
+    a, b = np.asarray(a), np.asarray(b)
+    pa, pb = local_positions(a), local_positions(b)
+    shortest = min(len(pa), len(pb))
+    best = np.inf
+    for shift in range(-max_shift, max_shift + 1):
+        x, y = (pa[shift:], pb) if shift >= 0 else (pa, pb[-shift:])
+        n = min(len(x), len(y))
+        if n >= max(2, shortest // 2):
+            best = min(best, float(np.linalg.norm(x[:n] - y[:n], axis=-1).mean()))
+    return best
+
+
 def root_path_error(a: np.ndarray, b: np.ndarray) -> float:
     """Mean distance (units) between two clips' ground paths (root x, z) over their common frames."""
     n = min(np.shape(a)[-2], np.shape(b)[-2])
@@ -357,3 +373,24 @@ def seam_jitter(positions: np.ndarray, seams: Sequence[int], radius: int = 2, fp
     for seam in seams:
         near[max(seam - 1 - radius, 0): seam - 1 + radius + 1] = True
     return float(accel[near].mean()) if near.any() else float("nan"), float(accel[~near].mean())
+
+
+def seam_peaks(positions: np.ndarray, seams: Sequence[int], radius: int = 2, fps: float = FPS) -> tuple[float, float]:
+    """The largest per-frame jitter within ``radius`` of each seam (mean over seams), and the same
+    maximum over every span of that width away from the seams (mean over spans).
+
+    A mean over the frames near a seam (``seam_jitter``) can hide one bad frame beside frames
+    that a blend made smoother than real; a peak cannot. ``positions [N, T, J, 3]``."""
+    accel = np.abs(np.diff(np.asarray(positions), n=2, axis=1)).mean(axis=(0, 2, 3)) * fps**2  # [T - 2]
+    width = 2 * radius + 1
+    if len(accel) < width:
+        return float("nan"), float("nan")
+    spans = np.lib.stride_tricks.sliding_window_view(accel, width).max(axis=1)  # span k covers k..k+width-1
+    centres = np.arange(len(spans)) + radius
+    at = [seam - 1 for seam in seams if radius <= seam - 1 < len(accel) - radius]
+    near = np.zeros(len(spans), bool)
+    for c in at:
+        near[max(c - 2 * radius, 0): c + 1] = True  # spans that touch the seam's span
+    seam_values = spans[np.searchsorted(centres, at)] if at else np.array([])
+    return (float(seam_values.mean()) if len(seam_values) else float("nan"),
+            float(spans[~near].mean()) if (~near).any() else float("nan"))

@@ -146,7 +146,7 @@ def test_inbetween_keeps_the_kept_frames_exactly_and_joins_the_root(run, bvh_dir
 
 def test_generate_long_chains_windows_without_a_root_jump(run):
     long = editing.generate_long(run, "proud", "walk", 150, window=48, overlap=12, sampling_steps=4)
-    assert long.features.shape == (1, 150, 132) and long.seams == [48, 84, 120]
+    assert long.features.shape == (1, 150, 132) and long.seams == [44, 76, 108, 140]
     ground = long.features[0][:, [124, 126]]
     steps = np.linalg.norm(np.diff(ground, axis=0), axis=1)
     for seam in long.seams:
@@ -205,3 +205,54 @@ def test_follow_path_can_return_the_root_heads_own_path(run, bvh_dir):
     free = editing.follow_path(run, path, "proud", "walk", sampling_steps=4, keep_path=False)
     assert free.shape == (1, len(path), 132)
     assert not np.allclose(free[0, :, 124], path[:, 0])
+
+
+def test_smooth_joins_keeps_the_generated_speed_after_a_single_known_frame():
+    t = torch.arange(20, dtype=torch.float64)
+    x = t.reshape(1, 1, -1).clone()  # a steady motion, one unit per frame
+    x[..., 1:] += 3.0  # the generated frames start off by 3
+    mask = torch.zeros(20)
+    mask[0] = 1  # one known frame: it tells a position, not a speed
+    out = editing.smooth_joins(x, mask)
+    steps = torch.diff(out[0, 0])
+    assert torch.allclose(steps[1:6], torch.ones(5, dtype=steps.dtype), atol=0.35)  # moving, not frozen at the join
+    assert abs(float(out[0, 0, 1] - 1.0)) < 0.5
+
+
+def test_join_roots_turns_the_generated_path_to_the_sources_facing():
+    T = 30
+    source = np.zeros((T, 4))
+    source[:, 2] = np.arange(T) * 0.5  # walks along +z, facing yaw 0
+    generated = np.zeros((1, T, 4))
+    generated[0, :, 0] = np.arange(T) * 0.5  # the model's root walks along +x, facing yaw pi/2
+    generated[0, :, 3] = np.pi / 2
+    out = editing._join_roots(generated, source, 5, 0)
+    np.testing.assert_allclose(out[0, 5:, 2], source[5:, 2], atol=1e-9)  # continues along +z
+    np.testing.assert_allclose(out[0, :, 0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(out[0, :, 3], 0.0, atol=1e-9)
+
+
+def test_load_clip_refuses_a_frame_rate_that_is_not_a_multiple_of_30(tmp_path, bvh_dir):
+    text = (bvh_dir / SOURCE).read_text()
+    odd = tmp_path / "odd.bvh"
+    odd.write_text(text.replace("Frame Time: 0.008333", "Frame Time: 0.04"))
+    assert "Frame Time: 0.04" in odd.read_text()
+    with pytest.raises(DataError, match="odd.bvh: frame time 0.04 s .25 fps.; expected 30 fps"):
+        editing.load_clip(odd)
+
+
+def test_read_path_reads_a_csv_without_a_header_and_names_a_nan_row(tmp_path):
+    plain = tmp_path / "plain.csv"
+    plain.write_text("0,0\n0,1\n0,2\n")
+    assert editing.read_path(plain).shape == (3, 2)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("nan,0\n0,1\n0,2\n")
+    with pytest.raises(DataError, match="frame 0 holds NaN"):
+        editing.read_path(bad)
+
+
+def test_generate_long_drops_each_windows_last_frames_and_checks_trim(run):
+    long = editing.generate_long(run, "proud", "walk", 100, window=48, overlap=12, trim=4, sampling_steps=3)
+    assert long.features.shape == (1, 100, 132) and long.seams == [44, 76]
+    with pytest.raises(SmlibError, match="trim=40"):
+        editing.generate_long(run, "proud", "walk", 100, window=48, overlap=12, trim=40)

@@ -183,3 +183,26 @@ def test_bootstrap_interval_respects_a_floor():
     assert floored[0] >= 0.0 and floored[1] == max(free[1], 0.0)
     assert floored[0] == max(free[0], 0.0)
 
+
+
+def test_aligned_pose_distance_finds_the_shift_between_two_takes():
+    rng = np.random.default_rng(0)
+    clip = np.zeros((60, 132))
+    clip[:, :124] = rng.normal(size=(60, 124))
+    clip[:, :124].reshape(60, 31, 4)[..., 0] += 3  # near-identity quaternions
+    later = clip[7:]  # the same motion, starting 7 frames later
+    assert E.pose_distance(clip, later) > 0.1
+    assert E.aligned_pose_distance(clip, later) == pytest.approx(0.0, abs=1e-9)
+    assert E.aligned_pose_distance(clip, clip) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_seam_peaks_sees_one_bad_frame_that_the_mean_hides():
+    t = np.arange(80, dtype=np.float64)
+    positions = np.zeros((1, 80, 2, 3))
+    positions[0, :, :, 0] = 0.01 * np.sin(t / 3)[:, None]  # gentle motion everywhere
+    positions[0, 40:, :, 0] += 0.002  # a small jolt at frame 40 ...
+    positions[0, 38:42, :, 0] = positions[0, 38, :, 0]  # ... beside frames held perfectly still
+    near_mean, elsewhere_mean = E.seam_jitter(positions, [40])
+    peak, elsewhere_peak = E.seam_peaks(positions, [40])
+    assert peak > elsewhere_peak
+    assert peak / elsewhere_peak > near_mean / elsewhere_mean
