@@ -25,6 +25,7 @@ dependencies:
   - nbformat>=5.9
   - nbconvert>=7.0
   - nbgrader>=0.9
+  - ipywidgets>=8.0  # tqdm's notebook progress bars
   - pip:
       - bvhio>=1.5
       - -e .
