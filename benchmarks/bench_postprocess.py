@@ -81,7 +81,7 @@ def untrained_run(paths: list[Path]) -> Run:
     windows = np.concatenate([make_windows(motion_to_features(read_bvh(p))) for p in paths])
     normalizer = Normalizer.fit(windows)
     cfg = TrainConfig(model=ModelConfig.preset("cpu", n_channels=len(normalizer.active)))
-    model = Denoiser(cfg.model).eval().requires_grad_(False)
+    model = Denoiser(cfg.model, Diffusion(cfg.schedule, cfg.num_timesteps)).eval().requires_grad_(False)
     return Run(model=model, diffusion=Diffusion(cfg.schedule, cfg.num_timesteps), normalizer=normalizer,
                config=cfg, step=0, history={}, data_hash="", path=Path("untrained"))
 

@@ -31,7 +31,7 @@ def build_network() -> tuple[nn.Module, str]:
     try:
         from smlib.models import Denoiser, ModelConfig
 
-        model = Denoiser(ModelConfig.preset("cpu", n_channels=CHANNELS))
+        model = Denoiser(ModelConfig.preset("cpu", n_channels=CHANNELS), Diffusion())
         name = "smlib.models.Denoiser (cpu preset)"
     except ImportError:
         model = nn.Sequential(nn.Conv1d(CHANNELS, 128, 3, padding=1), nn.SiLU(), nn.Conv1d(128, CHANNELS, 3, padding=1))

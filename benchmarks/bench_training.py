@@ -51,6 +51,7 @@ def matmul_gflops(n: int = 2048, repeats: int = 5, device: str = "cpu") -> float
 def measure(preset: str, data_path: str | None, steps: int, warmup: int) -> dict:
     """One preset: throughput, FLOPs per step, parameters, peak memory (run in a subprocess)."""
     from smlib.data import load_dataset
+    from smlib.diffusion import Diffusion
     from smlib.models import Denoiser, Discriminator, count_parameters
     from smlib.train import TrainConfig, train
 
@@ -71,7 +72,7 @@ def measure(preset: str, data_path: str | None, steps: int, warmup: int) -> dict
     model_cfg = dataclasses.replace(cfg.model, n_channels=len(data.normalizer.active))
     result = {
         "preset": preset, "batch": cfg.batch_size, "steps": steps,
-        "params": count_parameters(Denoiser(model_cfg)),
+        "params": count_parameters(Denoiser(model_cfg, Diffusion(cfg.schedule, cfg.num_timesteps))),
         "disc_params": count_parameters(Discriminator(model_cfg)),
         "clips_per_s": clips_per_s, "ms_per_step": 1000 * cfg.batch_size / clips_per_s,
         "gflop_per_step": counter.get_total_flops() / 1e9,
