@@ -220,11 +220,484 @@ def check_snr_crossing(crossing: Callable[[Any], int]) -> None:
 # ----------------------------------------------------------------------------------------------
 
 
+_FID_LIBRARY = ("smlib.metrics.fid", "smlib.metrics.frechet_distance", "smlib.metrics._trace_sqrt_product")
+_BOOTSTRAP_LIBRARY = ("smlib.metrics.bootstrap_ci", "smlib.metrics.resample_rows", "smlib.ablation.ratio_interval")
+
+
+def _fid_by_eigen(a: np.ndarray, b: np.ndarray) -> float:
+    """FID of two feature sets by symmetric eigendecompositions, written out again in float64:
+    ``tr sqrt(S_a S_b) = tr sqrt(S_a^(1/2) S_b S_a^(1/2))`` (the two matrices are similar)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    s_a, s_b = np.atleast_2d(np.cov(a, rowvar=False, ddof=1)), np.atleast_2d(np.cov(b, rowvar=False, ddof=1))
+    w, v = np.linalg.eigh(s_a)
+    root = (v * np.sqrt(np.clip(w, 0.0, None))) @ v.T
+    middle = root @ s_b @ root
+    trace_root = np.sqrt(np.clip(np.linalg.eigvalsh((middle + middle.T) / 2), 0.0, None)).sum()
+    return float(((a.mean(0) - b.mean(0)) ** 2).sum() + np.trace(s_a) + np.trace(s_b) - 2.0 * trace_root)
+
+
+def _exact_moments(rng: np.random.Generator, n: int, mean: np.ndarray, cov_root: np.ndarray) -> np.ndarray:
+    """``n`` samples whose sample mean is ``mean`` and whose sample covariance (ddof=1) is exactly
+    ``cov_root @ cov_root.T``: standard normals, centred and whitened, then mapped."""
+    z = rng.normal(size=(n, len(mean)))
+    z -= z.mean(0)
+    z = z @ np.linalg.inv(np.linalg.cholesky(np.atleast_2d(np.cov(z, rowvar=False)))).T
+    return z @ cov_root.T + mean
+
+
+def check_fid(fid: Callable[[np.ndarray, np.ndarray], float]) -> None:
+    """``fid(a, b)`` for features ``a [N_a, D]``, ``b [N_b, D]``: Eq. 13 with the sample means and the
+    sample covariances (ddof=1), ``|mu_a - mu_b|^2 + tr(S_a + S_b - 2 (S_a S_b)^(1/2))``."""
+    rng = np.random.default_rng(13)
+    mu1, mu2 = np.array([0.0, 1.0, 2.0, -1.0]), np.array([1.0, 1.0, -1.0, 0.5])
+    sd1, sd2 = np.array([1.0, 2.0, 0.5, 1.5]), np.array([3.0, 1.0, 1.0, 0.2])
+    closed = float(((mu1 - mu2) ** 2).sum() + ((sd1 - sd2) ** 2).sum())  # commuting covariances
+    rotation, _ = np.linalg.qr(rng.normal(size=(4, 4)))
+    cases = [
+        ("1-D: (m1 - m2)^2 + (s1 - s2)^2", _exact_moments(rng, 40, np.array([1.0]), np.array([[2.0]])),
+         _exact_moments(rng, 60, np.array([-2.0]), np.array([[3.0]])), 10.0),
+        ("diagonal covariances", _exact_moments(rng, 50, mu1, np.diag(sd1)), _exact_moments(rng, 70, mu2, np.diag(sd2)),
+         closed),
+        ("both Gaussians rotated alike", _exact_moments(rng, 50, rotation @ mu1, rotation @ np.diag(sd1)),
+         _exact_moments(rng, 35, rotation @ mu2, rotation @ np.diag(sd2)), closed),
+    ]
+    general_a, general_b = rng.normal(size=(80, 7)) @ rng.normal(size=(7, 7)), rng.normal(0.3, 1.0, size=(45, 7))
+    cases.append(("general covariances (they do not commute)", general_a, general_b, _fid_by_eigen(general_a, general_b)))
+    cases.append(("a set against itself", general_a, general_a, 0.0))
+    for what, a, b, expected in cases:
+        got = _run(fid, _FID_LIBRARY, a.copy(), b.copy())
+        expect_close(np.asarray(got).reshape(()), expected, f"fid(a, b), {what}", atol=1e-6, rtol=1e-6)
+
+
+class _Recorder:
+    """A metric for the bootstrap checks: it records which rows (column 0 holds a row id) each call
+    saw and returns a skewed function of them, so that percentiles differ from a normal fit."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[np.ndarray, np.ndarray, float]] = []
+
+    def __call__(self, x: Any, y: Any) -> float:
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        if x.ndim != 2 or y.ndim != 2:
+            raise ExerciseError(f"the metric takes two feature arrays [N, D]; got shapes {x.shape} and {y.shape}")
+        value = float(np.exp(2.0 * (x[:, 1].mean() - y[:, 1].mean())) + (x[:, 2] ** 2).mean() + 0.1)
+        self.calls.append((np.rint(x[:, 0]).astype(np.int64), np.rint(y[:, 0]).astype(np.int64), value))
+        return value
+
+
+def _grouped_set(rng: np.random.Generator, clips: np.ndarray, rows_per_clip: tuple[int, int], first_id: int,
+                 dim: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Features ``[N, dim + 1]`` (column 0: a unique row id from ``first_id``) and each row's clip."""
+    groups = np.concatenate([np.full(rng.integers(*rows_per_clip), c) for c in clips])
+    rng.shuffle(groups)
+    values = rng.lognormal(0.0, 0.6, size=(len(groups), dim)) * rng.choice([-1, 1], size=(len(groups), dim))
+    return np.column_stack([first_id + np.arange(len(groups)), values]), groups
+
+
+def _is_whole(ids: np.ndarray, id_to_row: dict[int, int], groups: np.ndarray, what: str,
+              replicate: int) -> dict[Any, int]:
+    """How often each clip was drawn in one replicate, from the row ids it used; ExerciseError
+    unless every drawn clip came with all its rows, equally often."""
+    counts = np.zeros(len(groups), np.int64)
+    for i in ids:
+        if int(i) not in id_to_row:
+            raise ExerciseError(f"replicate {replicate}: {what} holds a row that is not one of its rows "
+                                "(the sets must not be mixed up)")
+        counts[id_to_row[int(i)]] += 1
+    drawn = {}
+    for clip in np.unique(groups):
+        k = np.unique(counts[groups == clip])
+        if len(k) != 1:
+            raise ExerciseError(
+                f"replicate {replicate}: the rows of clip {clip} in {what} appear {sorted(k.tolist())} times: a "
+                "replicate must take whole clips (draw clip ids, then every row of each drawn clip), not single rows")
+        drawn[clip] = int(k[0])
+    return drawn
+
+
+def _replicate_draws(calls: list[tuple[np.ndarray, np.ndarray]], sets: tuple[tuple[dict, np.ndarray, str], ...],
+                     n_clips: int) -> list[dict[Any, int]]:
+    """Check every replicate (its row ids per set) and return how often it drew each clip."""
+    draws = []
+    for r, ids in enumerate(calls):
+        per_set = [_is_whole(i, id_to_row, groups, what, r) for i, (id_to_row, groups, what) in zip(ids, sets)]
+        for other, (_, _, what) in zip(per_set[1:], sets[1:]):
+            if other != per_set[0]:
+                raise ExerciseError(
+                    f"replicate {r}: {sets[0][2]} and {what} drew different clips: draw the clip ids ONCE per "
+                    "replicate and take the rows of those clips from both sets (the sets are paired by clip)")
+        total = sum(per_set[0].values())
+        if total != n_clips:
+            raise ExerciseError(f"replicate {r} drew {total} clips; draw as many clips as there are ({n_clips}), "
+                                "with replacement")
+        draws.append(per_set[0])
+    if not any(max(d.values()) > 1 for d in draws):
+        raise ExerciseError("no replicate drew a clip twice: draw the clips WITH replacement")
+    mean_draws = np.mean([[d[c] for c in sorted(draws[0])] for d in draws], axis=0)
+    if len(draws) >= 100 and (mean_draws.min() < 0.6 or mean_draws.max() > 1.4):
+        raise ExerciseError(f"clips are drawn unevenly (mean draws per replicate from {mean_draws.min():.2f} to "
+                            f"{mean_draws.max():.2f}; expected about 1 each): draw every clip with equal chance")
+    if len({tuple(sorted(d.items())) for d in draws}) < len(draws) // 2:
+        raise ExerciseError("most replicates drew the same clips: draw new clip ids for every replicate")
+    return draws
+
+
+def _percentile_interval(replicates: np.ndarray, centre: float, how: str) -> tuple[float, float]:
+    shifted = replicates - ((replicates.mean() if how == "mean" else np.median(replicates)) - centre)
+    low, high = np.percentile(shifted, [2.5, 97.5])
+    return float(low), float(high)
+
+
+def _pair(got: Any, what: str, size: int = 2) -> np.ndarray:
+    values = _array(got, what).reshape(-1)
+    expect(values.shape == (size,), f"{what} should return {size} numbers, got {values.shape[0]}")
+    expect(bool(np.all(np.isfinite(values))), f"{what} returned {values.tolist()}: a two-sided interval has two "
+                                               "finite ends")
+    return values
+
+
+def check_clip_bootstrap(bootstrap: Callable[..., Any]) -> None:
+    """``bootstrap(metric, a, b, groups_a, groups_b, n_boot, seed)`` -> ``(low, high)``: the point value
+    ``metric(a, b)`` and ``n_boot`` replicates, each drawing (once, for both sets) as many clip ids as
+    there are clips, with replacement, and taking every row of each drawn clip from both sets; the
+    replicates shifted to have the point value as their mean; their 2.5th and 97.5th percentiles."""
+    rng = np.random.default_rng(7)
+    clips = np.array([3, 5, 8, 11, 14, 20, 21, 22, 30, 31, 37, 40, 41, 44, 50, 52])  # 16 clip ids, not 0..15
+    a, groups_a = _grouped_set(rng, clips, (2, 6), 0)
+    b, groups_b = _grouped_set(rng, clips, (1, 5), 10_000)
+    sets = tuple(({int(i): row for row, i in enumerate(x[:, 0])}, g, what)
+                 for x, g, what in ((a, groups_a, "the first set"), (b, groups_b, "the second set")))
+    intervals = []
+    for seed, n_boot in ((3, 200), (3, 200), (4, 200)):
+        metric = _Recorder()
+        got = _pair(_run(bootstrap, _BOOTSTRAP_LIBRARY, metric, a.copy(), b.copy(), groups_a.copy(), groups_b.copy(),
+                         n_boot, seed), "the bootstrap")
+        expect(len(metric.calls) == n_boot + 1, f"the metric was called {len(metric.calls)} times; expected "
+                                                f"n_boot + 1 = {n_boot + 1} (the point value and every replicate)")
+        full = [i for i, (x, y, _) in enumerate(metric.calls)
+                if sorted(x.tolist()) == sorted(a[:, 0].astype(int).tolist())
+                and sorted(y.tolist()) == sorted(b[:, 0].astype(int).tolist())]
+        expect(bool(full), "no call of the metric saw both whole sets: compute the point value metric(a, b) too")
+        point = metric.calls[full[0]][2]
+        replicates = [c for i, c in enumerate(metric.calls) if i != full[0]]
+        _replicate_draws([(x, y) for x, y, _ in replicates], sets, len(clips))
+        low, high = _percentile_interval(np.array([v for _, _, v in replicates]), point, "mean")
+        expect_close(got, [low, high], "the interval (2.5th and 97.5th percentiles of the replicates, shifted so "
+                                       "that their mean is the point value)", atol=1e-9, rtol=1e-9)
+        intervals.append(got)
+    expect(np.array_equal(intervals[0], intervals[1]), "the same seed must give the same interval")
+    expect(not np.array_equal(intervals[0], intervals[2]), "another seed should give other replicates")
+
+
+def check_matched_floor(floor: Callable[..., Any]) -> None:
+    """``floor(train, train_styles, train_contents, reference, ref_styles, ref_contents, metric, repeats,
+    seed)`` -> ``(mean, std)`` over ``repeats`` values of ``metric(picked training rows, reference)``,
+    where each repeat picks, for every (style, content) pair of the reference, as many training rows
+    of that pair as the reference has (without replacement; with replacement when the pair has fewer),
+    falling back to training rows of the same content for a pair training never saw; std with ddof=0."""
+    rng = np.random.default_rng(11)
+    # (style, content): training rows, reference rows. Pair (0, 2) is never trained on: its content
+    # has training rows of styles 1 and 2 only, which the reference does not ask for.
+    layout = {(0, 0): (5, 3), (1, 0): (4, 3), (2, 0): (6, 2), (0, 1): (4, 2), (1, 1): (2, 4), (2, 1): (5, 0),
+              (1, 2): (3, 0), (2, 2): (3, 0), (0, 2): (0, 3)}
+    labels = {"train": [], "ref": []}
+    for pair, (n_train, n_ref) in layout.items():
+        labels["train"] += [pair] * n_train
+        labels["ref"] += [pair] * n_ref
+    order = {k: rng.permutation(len(v)) for k, v in labels.items()}
+    train_labels = np.array(labels["train"])[order["train"]]
+    ref_labels = np.array(labels["ref"])[order["ref"]]
+    train = np.column_stack([np.arange(len(train_labels)), rng.normal(size=(len(train_labels), 3))])
+    reference = np.column_stack([10_000 + np.arange(len(ref_labels)), rng.normal(size=(len(ref_labels), 3))])
+    library = ("smlib.metrics.label_matched_indices", "smlib.metrics.matched_real_floor", "smlib.metrics.real_floor")
+    repeats = 6
+    metric = _Recorder()
+    got = _pair(_run(floor, library, train.copy(), train_labels[:, 0].copy(), train_labels[:, 1].copy(),
+                     reference.copy(), ref_labels[:, 0].copy(), ref_labels[:, 1].copy(), metric, repeats, 5),
+                "the matched floor")
+    expect(len(metric.calls) == repeats, f"the metric was called {len(metric.calls)} times; expected once per "
+                                         f"repeat ({repeats})")
+    picks = []
+    for r, (x, y, _) in enumerate(metric.calls):
+        expect(sorted(y.tolist()) == sorted(reference[:, 0].astype(int).tolist()),
+               f"repeat {r}: the second argument of the metric must be the whole reference set, each row once")
+        expect(len(x) == len(reference), f"repeat {r}: {len(x)} training rows picked; expected one per reference row "
+                                         f"({len(reference)})")
+        expect(bool(np.all((x >= 0) & (x < len(train)))), f"repeat {r}: the picked rows must be training rows")
+        picked = train_labels[x]
+        for pair, (n_train, n_ref) in layout.items():
+            if n_train == 0 or n_ref == 0:  # the unseen pair is checked by content below
+                continue
+            mine = x[(picked[:, 0] == pair[0]) & (picked[:, 1] == pair[1])]
+            expect(len(mine) == n_ref, f"repeat {r}: {len(mine)} training rows of (style, content) {pair} picked; the "
+                                       f"reference has {n_ref} rows of that pair")
+            if n_train >= n_ref:
+                expect(len(set(mine.tolist())) == len(mine),
+                       f"repeat {r}: a training row of {pair} was picked twice although the pair has {n_train} rows "
+                       f"for the {n_ref} wanted: draw without replacement while the pool is large enough")
+        for content in range(3):
+            wanted = int((ref_labels[:, 1] == content).sum())
+            expect(int((picked[:, 1] == content).sum()) == wanted,
+                   f"repeat {r}: {int((picked[:, 1] == content).sum())} picked rows of content {content}, expected "
+                   f"{wanted}: a pair with no training rows falls back to training rows of the SAME CONTENT")
+        picks.append(tuple(sorted(x.tolist())))
+    expect(len(set(picks)) > 1, "every repeat picked the same training rows: draw anew in each repeat")
+    values = np.array([v for _, _, v in metric.calls])
+    expect_close(got, [values.mean(), values.std()], "(mean, std) of the repeats' values (std with ddof=0)",
+                 atol=1e-9, rtol=1e-9)
+
+
 # ----------------------------------------------------------------------------------------------
 # notebooks/08
 # ----------------------------------------------------------------------------------------------
 
 
+_STUDY: dict[str, Any] = {}  # the data and shared classifiers of check_new_variant, made once
+
+
+def _study_inputs() -> tuple[Any, Any]:
+    if not _STUDY:
+        from smlib.classifiers import train_classifiers
+        from smlib.data import load_dataset
+
+        _STUDY["data"] = load_dataset(progress=False)
+        _STUDY["classifiers"] = train_classifiers(_STUDY["data"], steps=20, seed=0)
+    return _STUDY["data"], _STUDY["classifiers"]
+
+
+def _flatten(values: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in values.items():
+        flat |= _flatten(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value}
+    return flat
+
+
+#: Settings that say how a run is driven, not what it learns (``recipe.RESUMABLE_KEYS`` less max_steps).
+_DRIVING_KEYS = {"checkpoint_every", "log_every", "device", "compile"}
+
+
+def check_new_variant(make_variant: Callable[..., dict]) -> None:
+    """``make_variant(data, classifiers, out_dir, budget, steps)`` -> the metrics of a NEW variant, the
+    full model without the foot-skate term: ``ablation.variant_config("full", budget, max_steps=steps)``
+    with ``losses.foot_skate = 0``, trained into ``out_dir`` and scored by ``evaluate_model`` with the
+    given (shared) classifiers, ``budget.n_samples`` windows, ``budget.sampling_steps`` DDIM steps,
+    seed 0, features dumped to ``out_dir / "features.npz"``."""
+    import json
+    import tempfile
+    from pathlib import Path
+
+    from smlib import ablation
+    from smlib.layout import n_diffused
+    from smlib.runs import load_checkpoint, read_history
+
+    data, classifiers = _study_inputs()
+    budget, steps = ablation.BUDGETS["quick"], 3
+    out_dir = Path(tempfile.mkdtemp(prefix="smlib-variant-")) / "no_foot_skate"
+    shortcuts = ("smlib.ablation.run_ablation", "smlib.ablation._ensure_trained", "smlib.ablation._ensure_evaluated")
+    metrics = _run(make_variant, shortcuts, data, classifiers, out_dir, budget, steps)
+    expect(isinstance(metrics, dict), f"return the metrics dict of evaluate_model, got {type(metrics).__name__}")
+    expect((out_dir / "config.json").is_file(), f"no config.json in out_dir: train the variant into out_dir")
+    saved = _flatten(json.loads((out_dir / "config.json").read_text()))
+    full = ablation.variant_config("full", budget, seed=0, max_steps=steps,
+                                   n_channels=n_diffused(len(data.normalizer.active), True))
+    expected = _flatten(full.to_dict())
+    differ = sorted(k for k in set(saved) | set(expected)
+                    if k.split(".")[-1] not in _DRIVING_KEYS and saved.get(k) != expected.get(k))
+    detail = ", ".join(f"{k}: {saved.get(k)!r} (full model {expected.get(k)!r})" for k in differ)
+    expect(differ == ["losses.foot_skate"] and saved["losses.foot_skate"] == 0,
+           f"the run's config should differ from the full model's only in losses.foot_skate (0); it differs in "
+           f"{detail or 'nothing'}")
+    step = int(load_checkpoint(out_dir / "checkpoint.pt")["step"])
+    history = read_history(out_dir)
+    expect(step == steps and len(history.get("step", ())) and int(history["step"][-1]) == steps,
+           f"the run should have trained the requested {steps} steps; its checkpoint is at step {step}")
+    expect("foot_skate" not in history, "the history logs a foot_skate term: the variant must not compute it")
+    kept = {"noise", "root", "foot", "velocity", "acceleration", "adversarial"}
+    expect(kept <= set(history), f"the variant should keep every other term; its history lacks "
+                                 f"{sorted(kept - set(history))}")
+    reference = data.heldout.unpadded()
+    for key, value in (("reference", "heldout, unpadded windows"), ("n_reference", len(reference)),
+                       ("checkpoint_step", steps), ("n_generated", budget.n_samples),
+                       ("sampling_steps", budget.sampling_steps)):
+        expect(metrics.get(key) == value, f"metrics[{key!r}] is {metrics.get(key)!r}; expected {value!r} (the study's "
+                                          "protocol: the unpadded held-out windows, the budget's count and sampler)")
+    expect((out_dir / "features.npz").is_file(), "dump the features to out_dir / 'features.npz' (features_path=)")
+    with np.load(out_dir / "features.npz") as dump:
+        real, generated = dump["real"], dump["generated"]
+    expect_close(real, classifiers.features(reference.windows)[0],
+                 "the dumped real features (the shared content classifier on the unpadded held-out windows)",
+                 atol=1e-5, rtol=1e-5)
+    expect_close(metrics["fid"], _fid_by_eigen(generated, real), "metrics['fid'] recomputed from the dumped features",
+                 atol=1e-6, rtol=1e-4)
+
+
+def check_ratio_interval(ratio_interval: Callable[..., Any]) -> None:
+    """``ratio_interval(generated, reference, real, groups, real_groups, metric, n_boot, seed)`` ->
+    ``(ratio, low, high)``: ``metric(generated, real) / metric(reference, real)`` and a paired
+    whole-clip bootstrap: each replicate draws the clip ids once (as many as there are clips, with
+    replacement), takes the same rows of ``generated`` and ``reference`` (they are paired row by row)
+    and the real rows of the drawn clips, and records ``log metric(gen*, real*) - log metric(ref*, real*)``;
+    the log-ratios are shifted so that their median is the log of the point ratio, and the interval is
+    ``exp`` of their 2.5th and 97.5th percentiles."""
+    rng = np.random.default_rng(21)
+    clips = np.array([2, 4, 6, 9, 12, 15, 16, 19, 23, 24, 28, 33, 35, 38, 43, 47])
+    generated, groups = _grouped_set(rng, clips, (1, 4), 0)
+    reference = generated.copy()
+    reference[:, 0] += 10_000
+    reference[:, 1:] = 0.7 * generated[:, 1:] + 0.5 * rng.normal(size=generated[:, 1:].shape)
+    real, real_groups = _grouped_set(rng, clips, (2, 6), 20_000)
+    n = len(generated)
+    sets = (({i: i for i in range(n)}, groups, "the generated (and reference) rows"),
+            ({20_000 + i: i for i in range(len(real))}, real_groups, "the real rows"))
+    results = []
+    for seed in (1, 1, 2):
+        n_boot = 200
+        metric = _Recorder()
+        got = _pair(_run(ratio_interval, _BOOTSTRAP_LIBRARY, generated.copy(), reference.copy(), real.copy(),
+                         groups.copy(), real_groups.copy(), metric, n_boot, seed), "the ratio interval", 3)
+        expect(len(metric.calls) == 2 * (n_boot + 1), f"the metric was called {len(metric.calls)} times; expected "
+                                                      f"2 (n_boot + 1) = {2 * (n_boot + 1)}: two FIDs per replicate")
+        calls = {"generated": [], "reference": []}
+        for x, y, value in metric.calls:
+            expect(bool(np.all(y >= 20_000)), "the second argument of every metric call must be (resampled) real rows")
+            kind = "generated" if np.all(x < 10_000) else "reference" if np.all((x >= 10_000) & (x < 20_000)) else None
+            expect(kind is not None, "the first argument of a metric call mixes generated and reference rows")
+            positions = x if kind == "generated" else x - 10_000
+            calls[kind].append((tuple(sorted(positions.tolist())), tuple(sorted(y.tolist())), value, positions, y))
+        full = (tuple(range(n)), tuple(sorted(real[:, 0].astype(int).tolist())))
+        points = {}
+        for kind in calls:
+            match = [i for i, c in enumerate(calls[kind]) if c[:2] == full]
+            expect(bool(match), f"no call scored the whole {kind} set against the whole real set (the point ratio)")
+            points[kind] = calls[kind].pop(match[0])[2]
+        partners: dict[tuple, list] = {}
+        for c in calls["reference"]:
+            partners.setdefault(c[:2], []).append(c)
+        logs, draws = [], []
+        for key, value, positions, y in ((c[:2], c[2], c[3], c[4]) for c in calls["generated"]):
+            expect(bool(partners.get(key)), "a replicate scored the generated rows without scoring the SAME rows of "
+                                            "the reference model against the SAME real rows: resample pairs of rows "
+                                            "(one draw for both models) and one real set per replicate")
+            logs.append(np.log(value) - np.log(partners[key].pop()[2]))
+            draws.append((positions, y))
+        _replicate_draws(draws, sets, len(clips))
+        point = points["generated"] / points["reference"]
+        low, high = _percentile_interval(np.array(logs), float(np.log(point)), "median")
+        expect_close(got, [point, np.exp(low), np.exp(high)],
+                     "(ratio, low, high): the point ratio and exp of the 2.5th and 97.5th percentiles of the "
+                     "log-ratios shifted to have the log point ratio as their median", atol=1e-9, rtol=1e-9)
+        results.append(got)
+    expect(np.array_equal(results[0], results[1]), "the same seed must give the same interval")
+    expect(not np.array_equal(results[0], results[2]), "another seed should give other replicates")
+
+
 # ----------------------------------------------------------------------------------------------
 # notebooks/09
 # ----------------------------------------------------------------------------------------------
+
+
+def _random_classifiers(data: Any) -> Any:
+    """A content and a style classifier with seeded random weights, left in TRAINING mode (dropout on),
+    whose confident outputs vary from window to window, so that averaging probabilities, averaging
+    logits and voting disagree."""
+    from smlib.classifiers import Classifiers, MotionClassifier
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(17)
+        nets = [MotionClassifier(n, feature_dim=32, width=16).train() for n in (6, 8)]
+        for net in nets:  # confident, window-dependent outputs: a mean of probabilities is not one of logits
+            net.head.weight.data *= 400.0
+    return Classifiers(*nets, data.normalizer, data.data_hash)
+
+
+def check_clip_predictions(predict: Callable[..., Any]) -> None:
+    """``predict(classifiers, clips)`` -> ``(content [N], style [N])`` for whole clips ``[T_i, 132]``: each
+    clip cut into windows (``windows.make_windows``), each classifier run in eval mode on the windows'
+    input (``classifiers.classifier_input``), its softmax probabilities averaged over the clip's
+    windows, and the most probable class taken."""
+    from smlib.classifiers import classifier_input
+    from smlib.windows import make_windows
+
+    data, _ = _study_inputs()
+    clips = [data.clips[i] for i in np.flatnonzero(data.clip_split == "heldout")]
+    train = [data.clips[i] for i in np.flatnonzero(data.clip_split == "train")]
+    clips += [np.concatenate([c, train[(i * 7 + 3) % len(train)][: 24 + 8 * (i % 5)]])  # two motions in one clip
+              for i, c in enumerate(train)]
+    clips.append(data.clips[0][:20])  # a clip of one window
+    classifiers = _random_classifiers(data)
+    got = _run(predict, ("smlib.evaluate.clip_predictions",), classifiers, [c.copy() for c in clips])
+    expect(isinstance(got, (tuple, list)) and len(got) == 2, "return (content labels, style labels)")
+    counts = [len(make_windows(c)) for c in clips]
+    x = classifier_input(classifiers.normalizer, np.concatenate([make_windows(c) for c in clips]))
+    bounds = np.cumsum([0] + counts)
+    for net, labels, what in ((classifiers.content, got[0], "content"), (classifiers.style, got[1], "style")):
+        with torch.no_grad():
+            p = torch.softmax(net.eval()(x).double(), -1).numpy()
+        expected = np.array([p[a:b].mean(0).argmax() for a, b in zip(bounds[:-1], bounds[1:])])
+        labels = _array(labels, f"{what} labels").reshape(-1)
+        expect(labels.shape == expected.shape, f"{what}: expected one label per clip ({len(clips)}), got {labels.shape}")
+        wrong = np.flatnonzero(labels != expected)
+        expect(not len(wrong), f"{what} labels of {len(wrong)} of {len(clips)} clips differ from the class with the highest "
+                               f"mean probability over the clip's windows (first: clip {wrong[:1].tolist()}, expected "
+                               f"{expected[wrong[:1]].tolist()}, got {labels[wrong[:1]].tolist()})")
+
+
+def check_leave_style_out(leave_out: Callable[..., Any]) -> None:
+    """``leave_out(data, style)`` -> a new ``PreparedData`` in which no training or validation window
+    has ``style``: every clip of that style is held out (``clip_split``), the held-out windows are
+    those of every held-out clip in clip order (``windows.window_clips``), the normaliser is fitted
+    again on the remaining training windows, ``split_rule`` names the style left out, and ``data``
+    itself is left as it was; an unknown style raises ValueError."""
+    from smlib.data import load_dataset
+    from smlib.windows import continuous_quaternion_signs, make_windows, padded_windows
+    from smlib.xia import STYLES
+
+    library = ("smlib.data.PreparedData.from_clips", "smlib.data.prepare", "smlib.data.load_dataset")
+    for validation, style in ((False, "old"), (True, "proud")):
+        data = load_dataset(progress=False, validation=validation)
+        before = (data.clip_split.copy(), data.train.windows.copy(), data.heldout.clips.copy(),
+                  data.normalizer.mean.copy(), data.split_rule)
+        got = _run(leave_out, library, data, style)
+        after = (data.clip_split, data.train.windows, data.heldout.clips, data.normalizer.mean, data.split_rule)
+        expect(all(np.array_equal(b, a) for b, a in zip(before, after)),
+               "the data given was changed: build a new PreparedData (dataclasses.replace) and leave `data` alone")
+        label = STYLES.index(style)
+        split = np.where(data.clip_styles == label, "heldout", data.clip_split)
+        expect(np.array_equal(np.asarray(got.clip_split), split),
+               f"clip_split: every {style} clip should be 'heldout', every other clip where it was")
+        for name in ("train", "validation"):
+            mine, theirs = getattr(got, name), getattr(data, name)
+            keep = theirs.styles != label
+            expect(len(mine) == int(keep.sum()), f"{name}: {len(mine)} windows; expected the {int(keep.sum())} "
+                                                 f"{name} windows of the other styles")
+            expect(np.array_equal(mine.windows, theirs.windows[keep]) and np.array_equal(mine.clips, theirs.clips[keep])
+                   and np.array_equal(mine.padded, theirs.padded[keep]),
+                   f"{name}: expected the {name} windows of the other styles, unchanged and in their order")
+        held = np.flatnonzero(split == "heldout")
+        windows = np.concatenate([make_windows(data.clips[i]) for i in held])
+        if data.quaternion_signs == "continuous":
+            windows = continuous_quaternion_signs(windows)
+        owner = np.repeat(held, [len(make_windows(data.clips[i])) for i in held])
+        heldout = got.heldout
+        expect(np.array_equal(heldout.clips, owner), f"heldout: expected the windows of clips {held.tolist()} in clip "
+                                                     f"order, got windows of clips {np.unique(heldout.clips).tolist()}")
+        expect_close(heldout.windows, windows, "heldout windows (as windows.window_clips cuts them)", atol=1e-9)
+        expect(np.array_equal(heldout.styles, data.clip_styles[owner])
+               and np.array_equal(heldout.contents, data.clip_contents[owner])
+               and np.array_equal(heldout.padded, np.concatenate([padded_windows(len(data.clips[i])) for i in held])),
+               "heldout: each window's style, content and padded flag should be its clip's")
+        frames = got.train.windows[..., :128].reshape(-1, 128)
+        expect_close(got.normalizer.mean, frames.mean(axis=0), "the normaliser's mean (fitted on the new training "
+                                                               "windows only)", atol=1e-9)
+        expect_close(got.normalizer.std, np.maximum(frames.std(axis=0), data.normalizer.std_floor),
+                     "the normaliser's std (fitted on the new training windows, same std floor)", atol=1e-9)
+        expect(np.array_equal(got.normalizer.constant, frames.max(axis=0) == frames.min(axis=0)),
+               "the normaliser's constant channels (fitted on the new training windows)")
+        expect(style in got.split_rule and got.split_rule != data.split_rule,
+               f"split_rule is {got.split_rule!r}: name the style left out (runs record the split)")
+        expect(got.data_hash == data.data_hash, "keep data_hash: the input files are the same")
+    try:
+        _run(leave_out, library, data, "sleepy")
+    except ValueError:
+        return
+    raise ExerciseError("leave_out(data, 'sleepy') should raise ValueError for an unknown style")
