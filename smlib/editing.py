@@ -14,12 +14,13 @@ fills in the rest. What is known differs:
 - **long clips** (``generate_long``): each window's first frames are the previous window's last.
 
 In the multi-task model the root is a head, not a diffused channel, so "keeping" or "following"
-a root cannot be done by replacement. Two things do it: the output's root is the given one
-(``Run.decode(root=...)``), and **reconstruction guidance** (``RootGuidance``, after Ho et al.'s
-video diffusion, 2022) steers the pose so that the root head agrees with the given path: each
-step's clean estimate is moved down the gradient of the root head's error. Without it the legs
-walk at the model's own pace while the body follows another path, and the feet slide.
-Notebooks/06, sections 6-8, teach it and measure both (decision D14).
+a root cannot be done by replacement. The output's root is simply the given one, and the foot
+clean-up pins the feet that then slide. **Reconstruction guidance** (``RootGuidance``, after Ho
+et al.'s video diffusion, 2022) can also steer the pose so that the root head agrees with the
+given path, moving each step's clean estimate down the gradient of the root head's error; it was
+measured and is off by default: it lowered the contact agreement of transfers and shook walks
+along drawn paths (decision D14). Where known frames meet generated ones, ``smooth_joins``
+removes the jolt that replacement leaves (D16). Taught in notebooks/06, sections 5-9.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from smlib.bvh import Motion, read_bvh
 from smlib.diffusion import DEFAULT_CLIP_X0, ClassifierFreeGuidance, Inpainting
 from smlib.errors import DataError, SmlibError
 from smlib.features import motion_to_features
-from smlib.layout import CONTACT_CHANNELS, GROUND_CHANNELS, N_FEATURES, N_MOTION, YAW_CHANNEL
+from smlib.layout import CONTACT_CHANNELS, GROUND_CHANNELS, N_FEATURES, ROOT_CHANNELS, YAW_CHANNEL
 from smlib.normalize import _wrap_angle
 from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run
@@ -129,7 +130,7 @@ def _model(run: Run, guidance: float, target: Tensor | None, root_guidance: floa
 # ----------------------------------------------------------------------------------- roots out
 def root_of(features: np.ndarray) -> np.ndarray:
     """The raw root channels x, y, z, yaw ``[..., T, 4]`` of features."""
-    return np.asarray(features)[..., N_MOTION - 4:N_MOTION]
+    return np.asarray(features)[..., ROOT_CHANNELS]
 
 
 def with_root(features: np.ndarray, root: np.ndarray, keep_height: bool = False) -> np.ndarray:
@@ -140,7 +141,7 @@ def with_root(features: np.ndarray, root: np.ndarray, keep_height: bool = False)
     """
     out = np.array(features, dtype=np.float64)
     channels = [*GROUND_CHANNELS, YAW_CHANNEL] + ([GROUND_CHANNELS[0] + 1] if keep_height else [])
-    offset = N_MOTION - 4
+    offset = ROOT_CHANNELS.start
     out[..., channels] = np.asarray(root)[..., [c - offset for c in channels]]
     return out
 
@@ -289,25 +290,29 @@ def path_root(path: np.ndarray, height: float) -> np.ndarray:
 
 @torch.no_grad()
 def follow_path(run: Run, path: Any, style: Any = "neutral", content: Any = "walk", *, n: int = 1,
-                sampling_steps: int = 50, root_guidance: float = 1.0, guidance: float = 0.0, seed: int = 0,
-                keep_path: bool = True, clip_x0: Any = DEFAULT_CLIP_X0) -> np.ndarray:
+                sampling_steps: int = 50, root_guidance: float = 0.0, guidance: float = 0.0, seed: int = 0,
+                keep_path: bool = True, final_timestep: int = FINAL_TIMESTEP,
+                clip_x0: Any = DEFAULT_CLIP_X0) -> np.ndarray:
     """Clips ``[n, T, 132]`` of ``style`` and ``content`` walking ``path`` (see ``read_path``).
 
-    The pose is generated from noise with ``RootGuidance`` towards the path's steps (so the legs
-    keep pace with it); the result's ground path and facing are the path itself, its height the
-    model's. ``T`` is the path's length. ``keep_path=False`` returns the root the model's head
+    The pose is generated from noise under the labels; the result's ground path and facing are
+    the path itself, its height the model's. ``root_guidance > 0`` steers the pose with
+    ``RootGuidance`` towards the path's steps; it is off by default because on drawn paths it
+    shook the walk far more than it saved in skating (decision D14); the foot clean-up
+    (``postprocess.remove_foot_skating``) is what pins the feet. ``T`` is the path's length. ``keep_path=False`` returns the root the model's head
     gives instead (how closely the guidance steered it).
     """
     values = read_path(path)
     check_length(run, len(values), "the path")
     (style_id,) = parse_labels(style, STYLES, "style")
     (content_id,) = parse_labels(content, CONTENTS, "content")
-    height = float(run.normalizer.mean[N_MOTION - 3])  # the training clips' mean root height
+    height = float(run.normalizer.mean[ROOT_CHANNELS.start + 1])  # the training clips' mean root height
     root = np.repeat(path_root(values, height)[None], n, 0)
     device = run.device
     x_T = torch.randn((n, run.n_diffused, len(values)), generator=torch.Generator().manual_seed(int(seed))).to(device)
     model = _model(run, guidance, path_steps(run, root), root_guidance)
     result = run.diffusion.ddim_sample(model, x_T=x_T, sampling_steps=sampling_steps, clip_x0=clip_x0,
+                                       final_timestep=final_timestep,
                                        style=torch.full((n,), style_id, device=device),
                                        content=torch.full((n,), content_id, device=device))
     return with_root(run.decode(result), root) if keep_path else run.decode(result)
@@ -443,7 +448,7 @@ def inbetween(run: Run, clip: Any, keep_start: int, keep_end: int, style: Any = 
     result.x0 = smooth_joins(result.x0, inpaint.mask, join_span)
     out = run.decode(result)
     root = _join_roots(root_of(out), root_of(features), keep_start, keep_end)
-    out[..., N_MOTION - 4:N_MOTION] = smooth_root_joins(root, inpaint.mask.cpu(), join_span)
+    out[..., ROOT_CHANNELS] = smooth_root_joins(root, inpaint.mask.cpu(), join_span)
     kept = np.r_[0:keep_start, T - keep_end:T]
     out[:, kept] = features[kept]
     return out
@@ -505,7 +510,7 @@ def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int =
             before = np.concatenate(pieces, axis=1)[:, -overlap:]
             root = np.concatenate([root_of(before), root_of(joined)[:, overlap:]], axis=1)
             known = np.r_[np.ones(overlap), np.zeros(length - overlap)]
-            joined[:, overlap:, N_MOTION - 4:N_MOTION] = smooth_root_joins(root, known, join_span)[:, overlap:]
+            joined[:, overlap:, ROOT_CHANNELS] = smooth_root_joins(root, known, join_span)[:, overlap:]
             pieces.append(joined[:, overlap:])
             seams.append(done)
             done += length - overlap
@@ -528,5 +533,5 @@ def _continue_root(pieces: list[np.ndarray], raw: np.ndarray, overlap: int) -> n
     z = -ground[..., 0] * sin + ground[..., 1] * cos
     root[..., 0], root[..., 2] = x + anchor[:, None, 0], z + anchor[:, None, 2]
     root[..., 3] = _wrap_angle(root[..., 3] + turn[:, None])
-    out[..., N_MOTION - 4:N_MOTION] = root
+    out[..., ROOT_CHANNELS] = root
     return out

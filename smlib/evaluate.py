@@ -39,7 +39,8 @@ from smlib.config import budget
 from smlib.data import PreparedData
 from smlib.errors import CheckpointError, DataError, EvaluationError  # noqa: F401
 from smlib.features import foot_contacts
-from smlib.files import atomic_write_json
+from smlib.diffusion import SAMPLERS
+from smlib.files import atomic_write, atomic_write_json
 from smlib.layout import CONTACT_CHANNELS, N_ROTATION
 from smlib.metrics import (  # noqa: F401  (re-exported)
     FPS, bootstrap_ci, fid, foot_skating, frechet_distance, jitter, joint_positions, kernel_inception_distance,
@@ -51,7 +52,6 @@ from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run, check_data
 from smlib.windows import WindowSet
 
-SAMPLERS = ("ddim", "ddpm")
 REFERENCE_SPLITS = ("heldout", "validation")
 WINDOW_CHOICES = ("unpadded", "all")
 
@@ -151,7 +151,7 @@ def denoising_error(run: Run, windows: WindowSet, timesteps: Any = (0, 10, 25, 5
     of ``x0_hat - x0`` over the diffused channels, in z-score units) and ``input_noise [K]``
     (``sqrt(1 - alpha_bar_t)``, the RMS error of the noisy input itself, up to the ``a`` scale):
     an estimate that improves on what it was given has ``error < input_noise``. Taught in
-    notebooks/03, section 4.
+    notebooks/03, section 6.
     """
     x0, _ = run.encode(windows.windows)
     noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(seed)).to(x0.device)
@@ -360,9 +360,9 @@ def evaluate_model(run: Run, data: PreparedData, classifiers: Classifiers | str 
         metrics[f"seconds_{stage}"], previous = mark - previous, mark
     metrics["seconds_total"] = time.perf_counter() - start
     if features_path is not None:
-        np.savez(features_path, real=real_content, generated=gen_content, real_style=real_style,
-                 generated_style=gen_style, styles=styles, contents=contents, real_clips=groups[1],
-                 generated_clips=groups[0])
+        arrays = dict(real=real_content, generated=gen_content, real_style=real_style, generated_style=gen_style,
+                      styles=styles, contents=contents, real_clips=groups[1], generated_clips=groups[0])
+        atomic_write(features_path, lambda handle: np.savez(handle, **arrays))
     return jsonable(metrics)
 
 
@@ -416,7 +416,7 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
     Returns the classifiers' accuracy on the real source clips (``*_accuracy_real``, the ceiling),
     ``rows`` (one per method and t0, means over clips and styles, and the same for the
     results whose style is the source's own: ``same_*``) and ``clips`` (every result). Taught in
-    notebooks/06, section 9.
+    notebooks/06, section 11.
     """
     from smlib.editing import transfer
     from smlib.features import foot_contacts
