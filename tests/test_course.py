@@ -64,10 +64,28 @@ def test_student_copy_fails_until_answered_and_teacher_copy_passes():
         _run_cells(student)
 
 
+def _course_notebook():
+    """A notebook that meets the whole convention: two exercises (one long), a library check, a question."""
+    notebook = _notebook()
+    notebook["cells"][0]["source"] += "\nWhere the course departs from the paper: [docs/paper_map.md](../docs/paper_map.md)."
+    long_solution = f"def table(n):\n    {BEGIN}\n" + "".join(f"    row_{i} = {i} * n\n" for i in range(10)) + \
+        "    return [" + ", ".join(f"row_{i}" for i in range(10)) + f"]\n    {END}\n"
+    notebook["cells"] += [
+        _cell("markdown", "Exercise: the times table of `n`.", ["exercise"]),
+        _cell("code", long_solution, ["solution"]),
+        _cell("code", "from smlib import exercises\nassert exercises.check_q_sample is not None and table(2)[3] == 6", ["check"]),
+        _cell("markdown", "Why does doubling commute with addition?", ["question"]),
+        _cell("markdown", "*Write your answer here.*", ["answer"]),
+    ]
+    return notebook
+
+
 def test_convention_problems():
-    assert convention_problems(_notebook()) == []
+    assert convention_problems(_course_notebook()) == []
+    problems = convention_problems(_notebook())  # one short exercise, no library check, no question, no map
+    assert len(problems) == 5 and any("paper_map" in p for p in problems) and any("question" in p for p in problems)
     bare = {"cells": [_cell("markdown", "# No goals")]}
-    assert len(convention_problems(bare)) == 4
+    assert len(convention_problems(bare)) == 6
 
 
 def test_cli_writes_student_copies(tmp_path):

@@ -53,7 +53,7 @@ def test_dev_is_test_plus_notebooks_and_each_stands_alone():
     test, notebooks = _extra("test"), _extra("notebooks")
     assert sorted(_extra("dev")) == sorted(test + notebooks)
     assert {"pytest", "hypothesis", "bvhio", "tomli"} <= {_split(r)[0] for r in test}
-    assert {_split(r)[0] for r in notebooks} == {"jupyterlab", "nbval", "ipykernel", "nbformat", "nbconvert", "nbgrader"}
+    assert {_split(r)[0] for r in notebooks} == {"jupyterlab", "nbval", "ipykernel", "ipywidgets", "nbformat", "nbconvert", "nbgrader"}
     tomli = next(r for r in test if r.startswith("tomli"))
     assert tomli.replace(" ", "").endswith(";python_version<'3.11'")  # only where tomllib is missing
 
