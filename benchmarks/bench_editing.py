@@ -217,7 +217,8 @@ def main() -> None:
     args = parser.parse_args()
 
     run = load_run(args.checkpoint)
-    result: dict = {"checkpoint": str(run.path), "split": args.split}
+    name = "pretrained/cpu" if args.checkpoint is None else Path(args.checkpoint).name  # no machine paths
+    result: dict = {"checkpoint": name, "split": args.split}
     if not args.timing_only:
         data = load_dataset(None, validation="validation" in run.data_split, progress=False)
         indices = np.flatnonzero(data.clip_split == args.split)

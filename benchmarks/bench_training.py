@@ -5,7 +5,9 @@ For each preset, in a fresh subprocess (so peak memory is per preset): the real 
 history rows after the warm-up. FLOPs of one training step (denoiser forward + backward,
 discriminator on fake, discriminator step; matmuls and convolutions) are counted with
 ``torch.utils.flop_counter.FlopCounterMode`` and set against a large matmul's GFLOP/s measured
-in the same run. Peak memory: the subprocess's max RSS (and CUDA peak allocation on a GPU).
+in the same run (grouped convolutions' backward corrected: torch's counter charges the weight
+gradient of a conv with G groups G times over, which for the denoiser's per-clip input filter,
+G = batch x channels, inflated the count eightfold). Peak memory: the subprocess's max RSS (and CUDA peak allocation on a GPU).
 
     python benchmarks/bench_training.py [--data DIR_OR_NPZ] [--steps 20] [--warmup 5]
 
@@ -24,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from math import prod
 from pathlib import Path
 
 import torch
@@ -48,6 +51,15 @@ def matmul_gflops(n: int = 2048, repeats: int = 5, device: str = "cpu") -> float
     return 2 * n**3 / best / 1e9
 
 
+def grouped_conv_backward_flop(grad_out_shape, x_shape, w_shape, bias, stride, padding, dilation,
+                               transposed, output_padding, groups, output_mask, out_shape, **kw) -> int:
+    """Each gradient (input, weight) of a conv costs what its forward does: 2 N T |w| (``w`` is
+    already per group; T is the output length, the input's for a transposed conv)."""
+    spatial = x_shape[2:] if transposed else grad_out_shape[2:]
+    forward = 2 * grad_out_shape[0] * prod(spatial) * prod(w_shape)
+    return forward * (int(output_mask[0]) + int(output_mask[1]))
+
+
 def measure(preset: str, data_path: str | None, steps: int, warmup: int) -> dict:
     """One preset: throughput, FLOPs per step, parameters, peak memory (run in a subprocess)."""
     from smlib.data import load_dataset
@@ -67,7 +79,8 @@ def measure(preset: str, data_path: str | None, steps: int, warmup: int) -> dict
     seconds = sum(cfg.log_every * cfg.batch_size / history["clips_per_s"][i] for i in timed)
     clips_per_s = len(timed) * cfg.log_every * cfg.batch_size / seconds
 
-    with tempfile.TemporaryDirectory() as tmp, FlopCounterMode(display=False) as counter:
+    with tempfile.TemporaryDirectory() as tmp, FlopCounterMode(
+            display=False, custom_mapping={torch.ops.aten.convolution_backward: grouped_conv_backward_flop}) as counter:
         train(dataclasses.replace(cfg, max_steps=1), data, Path(tmp) / "run", progress=False)
     model_cfg = dataclasses.replace(cfg.model, n_channels=len(data.normalizer.active))
     result = {
