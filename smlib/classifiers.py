@@ -23,8 +23,9 @@ from torch import nn
 
 from smlib.config import DEFAULT_CACHE, budget
 from smlib.errors import CheckpointError, DataError
-from smlib.files import atomic_write
+from smlib.files import atomic_write, to_numpy, to_storable
 from smlib.layout import N_MOTION, POSITION_CHANNELS, YAW_CHANNEL
+from smlib.metrics import accuracy
 from smlib.normalize import Normalizer
 from smlib.xia import CONTENTS, STYLES
 
@@ -144,8 +145,6 @@ class Classifiers:
 
     def save(self, path: str | Path) -> Path:
         """Write ``classifiers.pt`` atomically; it loads with ``torch.load(weights_only=True)``."""
-        from smlib.runs import to_storable
-
         state = {
             "format_version": CLASSIFIERS_FORMAT,
             "content": {"config": self.content.config, "state": self.content.state_dict()},
@@ -172,8 +171,6 @@ def load_classifiers(path: str | Path, data: Any = None) -> Classifiers:
             net = MotionClassifier(**state[key]["config"])
             net.load_state_dict(state[key]["state"])
             nets.append(net.eval().requires_grad_(False))
-        from smlib.runs import to_numpy
-
         bundle = Classifiers(*nets, Normalizer.from_dict(to_numpy(state["normalizer"])), str(state["data_hash"]),
                              dict(state.get("report", {})), str(state.get("data_split", "")))
     except CheckpointError:
@@ -208,10 +205,6 @@ def _fit(net: MotionClassifier, raw: torch.Tensor, labels: torch.Tensor, normali
         optimizer.step()
         losses.append(loss.item())
     return losses
-
-
-def _accuracy(predicted: np.ndarray, labels: np.ndarray) -> float:
-    return float((np.asarray(predicted) == np.asarray(labels)).mean()) if len(labels) else float("nan")
 
 
 def train_classifiers(data: Any, steps: int | None = None, seed: int = 0,
@@ -253,8 +246,8 @@ def train_classifiers(data: Any, steps: int | None = None, seed: int = 0,
         windows = getattr(data, split)
         if len(windows):
             content, style = bundle.predict(windows.windows)
-            report[f"{split}_content_accuracy"] = _accuracy(content, windows.contents)
-            report[f"{split}_style_accuracy"] = _accuracy(style, windows.styles)
+            report[f"{split}_content_accuracy"] = accuracy(content, windows.contents)
+            report[f"{split}_style_accuracy"] = accuracy(style, windows.styles)
     bundle.report = report
     if path is not None:
         bundle.save(path)

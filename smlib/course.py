@@ -26,8 +26,10 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import sys
 from pathlib import Path
 
+from smlib.errors import SmlibError
 from smlib.files import atomic_write_text
 
 BEGIN, END = "### BEGIN SOLUTION", "### END SOLUTION"
@@ -70,17 +72,17 @@ def strip_solution(source: str) -> str:
         marker = line.strip()
         if marker == BEGIN:
             if inside:
-                raise ValueError(f"line {number}: nested '{BEGIN}'")
+                raise SmlibError(f"line {number}: nested '{BEGIN}'")
             inside = True
             out.append(line[: len(line) - len(line.lstrip())] + STUB)
         elif marker == END:
             if not inside:
-                raise ValueError(f"line {number}: '{END}' without '{BEGIN}'")
+                raise SmlibError(f"line {number}: '{END}' without '{BEGIN}'")
             inside = False
         elif not inside:
             out.append(line)
     if inside:
-        raise ValueError(f"'{BEGIN}' without '{END}'")
+        raise SmlibError(f"'{BEGIN}' without '{END}'")
     return "\n".join(out)
 
 
@@ -258,8 +260,8 @@ def write_student_copies(src: Path, out: Path) -> list[Path]:
     for path in _notebooks(src):
         try:
             student = student_notebook(_read(path))
-        except ValueError as error:
-            raise ValueError(f"{path}: {error}") from None
+        except SmlibError as error:
+            raise SmlibError(f"{path}: {error}") from None
         written.append(_write(Path(out) / path.name, student))
     return written
 
@@ -325,4 +327,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    try:
+        raise SystemExit(main())
+    except SmlibError as error:  # one line naming the notebook and the line, as the smlib CLI does
+        print(f"error: {error}", file=sys.stderr)
+        raise SystemExit(1) from None

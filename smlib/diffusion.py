@@ -691,12 +691,3 @@ class ClassifierFreeGuidance(nn.Module):
         if isinstance(output, (tuple, list)):
             return (guided, *(v[:batch] if isinstance(v, Tensor) else v for v in output[1:]))
         return guided
-
-
-def __getattr__(name: str) -> Any:
-    """``GaussianMixtureDenoiser`` lived here before ``smlib.toy``; it is still importable from here."""
-    if name == "GaussianMixtureDenoiser":
-        from smlib.toy import GaussianMixtureDenoiser
-
-        return GaussianMixtureDenoiser
-    raise AttributeError(f"module 'smlib.diffusion' has no attribute {name!r}")

@@ -43,7 +43,7 @@ from smlib.diffusion import SAMPLERS
 from smlib.files import atomic_write, atomic_write_json
 from smlib.layout import CONTACT_CHANNELS, N_ROTATION
 from smlib.metrics import (  # noqa: F401  (re-exported)
-    FPS, bootstrap_ci, fid, foot_skating, frechet_distance, jitter, joint_positions, kernel_inception_distance,
+    FPS, accuracy, bootstrap_ci, fid, foot_skating, frechet_distance, jitter, joint_positions, kernel_inception_distance,
     label_matched_indices, matched_real_floor, mean_pairwise_distance, multimodality, nearest_distances,
     real_floor, resample_rows, root_speed,
 )
@@ -213,10 +213,6 @@ def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 else float("nan")
 
 
-def _accuracy(predicted: np.ndarray, labels: np.ndarray) -> float:
-    return float((np.asarray(predicted) == np.asarray(labels)).mean()) if len(labels) else float("nan")
-
-
 def jsonable(value: Any) -> Any:
     """Plain Python types with NaN/inf as None, so ``json.dump`` writes strict JSON."""
     if isinstance(value, dict):
@@ -335,9 +331,9 @@ def evaluate_model(run: Run, data: PreparedData, classifiers: Classifiers | str 
     metrics |= _scores("style_", gen_style, real_style, train_style, n_boot, seed, labels, groups)
     marks["scores"] = time.perf_counter()
     metrics |= {
-        "content_accuracy": _accuracy(gen_pred[0], contents), "style_accuracy": _accuracy(gen_pred[1], styles),
-        "content_accuracy_real": _accuracy(real_pred[0], reference.contents),
-        "style_accuracy_real": _accuracy(real_pred[1], reference.styles),
+        "content_accuracy": accuracy(gen_pred[0], contents), "style_accuracy": accuracy(gen_pred[1], styles),
+        "content_accuracy_real": accuracy(real_pred[0], reference.contents),
+        "style_accuracy_real": accuracy(real_pred[1], reference.styles),
         "diversity": mean_pairwise_distance(gen_content),
         "diversity_real": mean_pairwise_distance(real_content),
         "multimodality": multimodality(gen_content, styles, contents),
@@ -496,8 +492,8 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
     return jsonable({"split": split, "sampling_steps": sampling_steps, "keep_root": keep_root,
                      "root_guidance": root_guidance, "guidance": guidance, "keep_contacts": keep_contacts,
                      "cleanup": cleanup,
-                     "style_accuracy_real": _accuracy(real_style, data.clip_styles[indices]),
-                     "content_accuracy_real": _accuracy(real_content, data.clip_contents[indices]),
+                     "style_accuracy_real": accuracy(real_style, data.clip_styles[indices]),
+                     "content_accuracy_real": accuracy(real_content, data.clip_contents[indices]),
                      "seconds": time.perf_counter() - start, "rows": rows,
                      "clips": records})
 

@@ -1101,7 +1101,7 @@ def check_new_variant(make_variant: Callable[..., dict]) -> None:
     shortcuts = ("smlib.ablation.run_ablation", "smlib.ablation._ensure_trained", "smlib.ablation._ensure_evaluated")
     metrics = _run(make_variant, shortcuts, data, classifiers, out_dir, budget, steps)
     expect(isinstance(metrics, dict), f"return the metrics dict of evaluate_model, got {type(metrics).__name__}")
-    expect((out_dir / "config.json").is_file(), f"no config.json in out_dir: train the variant into out_dir")
+    expect((out_dir / "config.json").is_file(), "no config.json in out_dir: train the variant into out_dir")
     saved = _flatten(json.loads((out_dir / "config.json").read_text()))
     full = ablation.variant_config("full", budget, seed=0, max_steps=steps,
                                    n_channels=n_diffused(len(data.normalizer.active), True))

@@ -34,6 +34,11 @@ from smlib.skeleton import FOOT_JOINTS
 FPS = 30.0
 
 
+def accuracy(predicted: np.ndarray, labels: np.ndarray) -> float:
+    """Fraction of ``predicted`` equal to ``labels`` (NaN when there are none)."""
+    return float((np.asarray(predicted) == np.asarray(labels)).mean()) if len(labels) else float("nan")
+
+
 def _as_features(name: str, x: Any) -> np.ndarray:
     x = np.asarray(x.detach().cpu() if isinstance(x, torch.Tensor) else x, dtype=np.float64)
     if x.ndim != 2:

@@ -16,8 +16,6 @@ rotatable 3-D player in JupyterLab see ``smlib.viewer``.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -28,7 +26,9 @@ from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
 from matplotlib.figure import Figure
 
 from smlib.errors import SmlibError
+from smlib.files import atomic_destination
 from smlib.features import features_to_motion
+from smlib.layout import CONTACT_CHANNELS, N_FEATURES, N_MOTION
 from smlib.skeleton import FOOT_JOINTS, JOINT_NAMES, PARENTS
 
 LEFT_COLOR, RIGHT_COLOR, CONTACT_COLOR = "#c0392b", "#2b4c7e", "#f39c12"
@@ -43,7 +43,7 @@ def clip_positions(clip: Any, parents: Sequence[int] | None = None) -> tuple[np.
     if hasattr(clip, "world_positions"):
         return np.asarray(clip.world_positions(), dtype=np.float64), np.asarray(clip.parents)
     array = clip.detach().cpu().numpy() if hasattr(clip, "detach") else np.asarray(clip)
-    if array.ndim == 2 and array.shape[1] in (128, 132):
+    if array.ndim == 2 and array.shape[1] in (N_MOTION, N_FEATURES):
         return clip_positions(features_to_motion(array))
     if array.ndim == 3 and array.shape[2] == 3:
         if parents is None:
@@ -61,7 +61,7 @@ def clip_contacts(clip: Any) -> np.ndarray | None:
     if hasattr(clip, "world_positions"):
         return None
     array = clip.detach().cpu().numpy() if hasattr(clip, "detach") else np.asarray(clip)
-    return array[:, 128:132] >= 0.5 if array.ndim == 2 and array.shape[1] == 132 else None
+    return array[:, CONTACT_CHANNELS] >= 0.5 if array.ndim == 2 and array.shape[1] == N_FEATURES else None
 
 
 def to_z_up(points: np.ndarray) -> np.ndarray:
@@ -323,14 +323,8 @@ def to_jshtml(anim: FuncAnimation, embed_limit_mb: float = 20.0) -> Any:
 
 def _save_atomically(anim: FuncAnimation, path: Path, writer: Any, dpi: int | None) -> Path:
     """Write the animation to a temporary file beside ``path``, then move it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(handle)
-    try:
+    with atomic_destination(path) as temporary:
         anim.save(temporary, writer=writer, dpi=dpi)
-        os.replace(temporary, path)
-    finally:
-        Path(temporary).unlink(missing_ok=True)
     return path
 
 

@@ -27,7 +27,8 @@ from scipy.ndimage import gaussian_filter1d
 
 from smlib.bvh import Motion, write_bvh
 from smlib.errors import SmlibError
-from smlib.features import CONTACT_CHANNELS, POSITION_CHANNELS, ROTATION_CHANNELS, YAW_CHANNEL, features_to_motion
+from smlib.features import features_to_motion
+from smlib.layout import CONTACT_CHANNELS, N_FEATURES, N_MOTION, POSITION_CHANNELS, ROTATION_CHANNELS, YAW_CHANNEL
 from smlib.metrics import foot_skating  # noqa: F401  (the metric is smlib.metrics'; re-exported)
 from smlib.rotations import fix_quaternion_signs, quat_mul, quat_normalize, quat_to_matrix  # noqa: F401
 from smlib.skeleton import FOOT_JOINTS, unit_scale
@@ -44,7 +45,7 @@ def _numpy(x: Any) -> np.ndarray:
 # ------------------------------------------------------------------------------------ smoothing
 def _check_features(features: np.ndarray, name: str = "features") -> np.ndarray:
     features = np.asarray(features, dtype=np.float64)
-    if features.ndim < 2 or features.shape[-1] not in (128, 132):
+    if features.ndim < 2 or features.shape[-1] not in (N_MOTION, N_FEATURES):
         raise SmlibError(f"{name} must be [..., T, 128|132] feature frames, got shape {features.shape}")
     return features
 
@@ -67,7 +68,7 @@ def smooth_features(features: Any, sigma: float = 1.0, *, contacts: bool = False
     features[..., POSITION_CHANNELS] = gaussian_filter1d(features[..., POSITION_CHANNELS], sigma, axis=time, mode="nearest")
     yaw = gaussian_filter1d(np.unwrap(features[..., YAW_CHANNEL], axis=-1), sigma, axis=-1, mode="nearest")
     features[..., YAW_CHANNEL] = np.pi - np.mod(np.pi - yaw, 2 * np.pi)
-    if contacts and features.shape[-1] == 132:
+    if contacts and features.shape[-1] == N_FEATURES:
         smoothed = gaussian_filter1d(features[..., CONTACT_CHANNELS], sigma, axis=time, mode="nearest")
         features[..., CONTACT_CHANNELS] = (smoothed >= 0.5).astype(np.float64)
     return features
@@ -227,7 +228,7 @@ def _as_motion_and_contacts(clip: Any, contacts: Any | None) -> tuple[Motion, np
         if features.ndim != 2:
             raise SmlibError(f"remove_foot_skating takes one clip [T, 128|132], got shape {features.shape}")
         if contacts is None:
-            if features.shape[1] != 132:
+            if features.shape[1] != N_FEATURES:
                 raise SmlibError("features [T, 128] carry no contact channels: pass `contacts` [T, 4]")
             contacts = features[:, CONTACT_CHANNELS]
         motion = features_to_motion(features)

@@ -28,7 +28,7 @@ import torch
 from smlib.config import package_dir
 from smlib.diffusion import Diffusion, SampleResult
 from smlib.errors import CheckpointError, SmlibError
-from smlib.files import atomic_write
+from smlib.files import atomic_write, to_numpy, to_storable  # noqa: F401  (to_numpy re-exported)
 from smlib.layout import N_MOTION, from_diffused, n_diffused, to_diffused
 from smlib.models import Denoiser
 from smlib.normalize import Normalizer
@@ -58,28 +58,6 @@ def pretrained_checkpoint() -> Path:
 
 
 # ----------------------------------------------------------------------------- checkpoint files
-
-
-def to_storable(value: Any) -> Any:
-    """numpy arrays -> torch tensors (recursively), so checkpoints load with weights_only=True."""
-    if isinstance(value, np.ndarray):
-        return torch.from_numpy(value.copy())  # a contiguous copy (keeps 0-d arrays 0-d)
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, dict):
-        return {k: to_storable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return type(value)(to_storable(v) for v in value)
-    return value
-
-
-def to_numpy(value: Any) -> Any:
-    """The inverse of ``to_storable`` for dicts of tensors."""
-    if isinstance(value, torch.Tensor):
-        return value.numpy()
-    if isinstance(value, dict):
-        return {k: to_numpy(v) for k, v in value.items()}
-    return value
 
 
 def parameter_digest(model: torch.nn.Module) -> str:

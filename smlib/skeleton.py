@@ -30,6 +30,7 @@ import numpy as np
 
 from .bvh import Motion
 from .errors import SmlibError
+from .layout import N_JOINTS  # noqa: F401  (re-exported: skeleton.N_JOINTS)
 
 JOINT_NAMES: tuple[str, ...] = (
     "Hips", "LHipJoint", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase",
@@ -38,7 +39,7 @@ JOINT_NAMES: tuple[str, ...] = (
     "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "LeftFingerBase", "LeftHandIndex1", "LThumb",
     "RightShoulder", "RightArm", "RightForeArm", "RightHand", "RightFingerBase", "RightHandIndex1", "RThumb",
 )  # fmt: skip
-N_JOINTS = len(JOINT_NAMES)
+# N_JOINTS (31) is owned by `layout`, which sizes the feature channels from it
 
 #: Parent index per joint (-1 for the root), in file order.
 PARENTS = np.array([-1, 0, 1, 2, 3, 4, 0, 6, 7, 8, 9, 0, 11, 12, 13, 14, 15, 13, 17, 18, 19, 20, 21, 20,

@@ -35,6 +35,7 @@ import plotly.io as pio
 from plotly.subplots import make_subplots
 
 from smlib.errors import SmlibError
+from smlib.layout import N_FEATURES, N_MOTION
 from smlib.plotting import FLOOR_DARK, FLOOR_LIGHT, PATH_COLOR, bone_colors, clip_positions, to_z_up
 
 MIME_TYPE = "application/vnd.plotly.v1+json"
@@ -209,7 +210,7 @@ def _as_clips(clips: Any) -> list[Any]:
     if isinstance(clips, (list, tuple)):
         return list(clips)
     array = clips.detach().cpu().numpy() if hasattr(clips, "detach") else clips
-    if isinstance(array, np.ndarray) and array.ndim == 3 and array.shape[-1] in (128, 132):
+    if isinstance(array, np.ndarray) and array.ndim == 3 and array.shape[-1] in (N_MOTION, N_FEATURES):
         return list(array)  # a batch of feature clips [N, T, 132]
     return [clips]
 

@@ -658,7 +658,6 @@ register(exercises.check_hold_known,
 
 import dataclasses
 
-import numpy as np
 import scipy.linalg
 
 

@@ -88,6 +88,16 @@ def test_convention_problems():
     assert len(convention_problems(bare)) == 6
 
 
+def test_cli_names_the_notebook_with_unbalanced_markers(tmp_path):
+    notebook = _notebook()
+    notebook["cells"][2]["source"] = f"{BEGIN}\nreturn 2 * x\n"
+    (tmp_path / "01_demo.ipynb").write_text(json.dumps(notebook))
+    result = subprocess.run([sys.executable, "-m", "smlib.course", "student", str(tmp_path), str(tmp_path / "out")],
+                            capture_output=True, text=True)
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines() == [f"error: {tmp_path / '01_demo.ipynb'}: '{BEGIN}' without '{END}'"]
+
+
 def test_cli_writes_student_copies(tmp_path):
     src = tmp_path / "nb"
     src.mkdir()

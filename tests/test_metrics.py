@@ -206,3 +206,8 @@ def test_seam_peaks_sees_one_bad_frame_that_the_mean_hides():
     peak, elsewhere_peak = E.seam_peaks(positions, [40])
     assert peak > elsewhere_peak
     assert peak / elsewhere_peak > near_mean / elsewhere_mean
+
+
+def test_accuracy_counts_matches_and_is_nan_without_labels():
+    assert E.accuracy(np.array([1, 2, 3]), np.array([1, 0, 3])) == pytest.approx(2 / 3)
+    assert np.isnan(E.accuracy(np.array([]), np.array([])))

@@ -16,7 +16,8 @@ from smlib.models import Denoiser, ModelConfig
 from smlib.normalize import Normalizer
 from smlib.postprocess import remove_foot_skating
 from smlib.recipe import TrainConfig
-from smlib.runs import CHECKPOINT_FORMAT, Run, save_checkpoint, to_storable
+from smlib.files import to_storable
+from smlib.runs import CHECKPOINT_FORMAT, Run, save_checkpoint
 from smlib.windows import make_windows
 
 SOURCE = "neutral_01_000.bvh"

@@ -28,3 +28,8 @@ def test_heights_in_the_docstring_are_measured(bvh_dir) -> None:
     assert (np.median(walk[:, 0, 1]) - floor) * skeleton.UNIT_METRES == pytest.approx(0.973, abs=1e-3)
     thigh, shin = np.linalg.norm(skeleton.OFFSETS[[3, 4]], axis=1) * skeleton.UNIT_METRES
     assert (round(thigh, 2), round(shin, 2)) == (0.40, 0.42)  # human-sized limbs in metres
+
+
+def test_the_joint_table_has_the_layouts_joint_count():
+    from smlib import layout
+    assert len(skeleton.JOINT_NAMES) == len(skeleton.PARENTS) == layout.N_JOINTS == skeleton.N_JOINTS
