@@ -4,7 +4,8 @@ import sys
 
 import pytest
 
-from smlib.course import BEGIN, END, convention_problems, strip_solution, student_notebook, write_student_copies
+from smlib.course import (BEGIN, END, convention_problems, strip_solution, student_notebook, unbacked_numbers,
+                          write_student_copies)
 
 
 def _cell(kind, source, tags=()):
@@ -86,6 +87,19 @@ def test_convention_problems():
     assert len(problems) == 5 and any("paper_map" in p for p in problems) and any("question" in p for p in problems)
     bare = {"cells": [_cell("markdown", "# No goals")]}
     assert len(convention_problems(bare)) == 6
+
+
+def test_unbacked_numbers_flags_a_number_no_output_prints():
+    notebook = _notebook()
+    notebook["cells"].insert(1, _cell("markdown", "The model reaches an FID of 3.14 after 1500 steps."))
+    notebook["cells"][3]["outputs"] = [{"output_type": "stream", "name": "stdout", "text": "fid 3.141\n"}]
+    assert [p.split(": ")[1] for p in unbacked_numbers(notebook)] == ["1500 in 'The model reaches an FID of 3.14 after 1500 steps.'"]
+    assert unbacked_numbers(notebook, results_text="steps 1500") == []
+    notebook["cells"][1]["source"] = "The paper reports 2.79 in Table 2; we keep `0.02` and $0.5$."
+    assert unbacked_numbers(notebook) == []  # the paper's numbers, code spans and LaTeX are exempt
+    notebook["cells"][1]["source"] = "It improves by 64%."
+    notebook["cells"][3]["outputs"][0]["text"] = "ratio 0.64\n"
+    assert unbacked_numbers(notebook) == []  # a percentage may come from a fraction
 
 
 def test_cli_names_the_notebook_with_unbalanced_markers(tmp_path):
@@ -178,6 +192,16 @@ def test_nbgrader_generates_the_assignment_and_autogrades_it(tmp_path):
 def test_committed_notebooks_carry_the_nbgrader_metadata_mark_writes(path):
     notebook = json.loads(path.read_text(encoding="utf-8"))
     assert notebook == nbgrader_metadata(notebook, path.stem), "run `python -m smlib.course mark notebooks/`"
+
+
+def test_teaching_md_points_table_is_the_notebooks():
+    text = (ROOT / "docs" / "teaching.md").read_text(encoding="utf-8")
+    for name, row in points_table(ROOT / "notebooks").items():
+        line = next((l for l in text.splitlines() if l.startswith(f"| `{name}` |")), None)
+        assert line is not None, f"docs/teaching.md has no row for {name}"
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert [int(cells[1]), int(cells[2]), float(cells[3]), float(cells[4])] == \
+            [row["exercises"], row["questions"], row["autograded"], row["by_hand"]], (name, line)
 
 
 def test_every_notebook_is_worth_points():

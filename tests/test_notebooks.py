@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from smlib.course import BEGIN, convention_problems, student_notebook
+from smlib.course import BEGIN, convention_problems, results_text, student_notebook, unbacked_numbers
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("*.ipynb"))
 MACHINE_PATH = re.compile(r"/(work|tmp|root|home)/[A-Za-z]")
@@ -27,6 +27,13 @@ def test_notebook_convention_size_and_paths(path):
     student = student_notebook(notebook)
     assert BEGIN not in json.dumps(student)
     assert "NotImplementedError" in json.dumps(student)
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_every_number_in_the_narration_is_backed_by_an_output_or_a_results_file(path):
+    """Narration cannot drift: re-executing a notebook whose text quotes an old number fails here."""
+    notebook = json.loads(path.read_text(encoding="utf-8"))
+    assert unbacked_numbers(notebook, results_text(path.parent.parent)) == []
 
 
 TAUGHT = re.compile(r"notebooks/(\d\d),\s+sections?\s+(\d+[a-z]?)(?:-(\d+))?")
