@@ -30,7 +30,13 @@ COMMANDS = {
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Shows every option's default in ``--help`` and keeps the description's line breaks."""
+    """Shows every option's default in ``--help`` and keeps the description's line breaks; an
+    option whose help already says its default (``default: the pretrained model``) keeps its words."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.help and "default" in action.help.lower():
+            return action.help
+        return super()._get_help_string(action)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -213,6 +213,31 @@ def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 else float("nan")
 
 
+def _ratio_intervals(gen: dict[str, np.ndarray], real: dict[str, np.ndarray], groups: tuple[np.ndarray, np.ndarray],
+                     n_boot: int, seed: int) -> dict[str, list[float]]:
+    """95% intervals of the generated / real ratios of jitter, foot skating and nearest-training
+    distance, resampling whole clips, paired as for FID (``metrics.bootstrap_ci``).
+
+    ``gen`` / ``real`` hold ``positions [N, T, J, 3]``, ``contacts [N, T, 4]`` and ``nn [N]``.
+    The rows are passed to ``bootstrap_ci`` as their indices, so each replicate recomputes the
+    pooled statistic (e.g. jitter over all drawn windows) exactly as the point estimate does.
+    """
+    measures = {
+        "jitter_ratio": lambda d, rows: jitter(d["positions"][rows]),
+        "foot_skating_ratio": lambda d, rows: foot_skating(d["positions"][rows], d["contacts"][rows]),
+        "nn_train_ratio": lambda d, rows: float(d["nn"][rows].mean()),
+    }
+    rows_a, rows_b = np.arange(len(gen["nn"]))[:, None], np.arange(len(real["nn"]))[:, None]
+    intervals = {}
+    for key, measure in measures.items():
+        def ratio(a: np.ndarray, b: np.ndarray, measure=measure) -> float:
+            return _ratio(measure(gen, a[:, 0].astype(int)), measure(real, b[:, 0].astype(int)))
+
+        intervals[f"{key}_ci95"] = list(bootstrap_ci(ratio, rows_a, rows_b, n_boot=n_boot, seed=seed,
+                                                     groups_a=groups[0], groups_b=groups[1]))
+    return intervals
+
+
 def jsonable(value: Any) -> Any:
     """Plain Python types with NaN/inf as None, so ``json.dump`` writes strict JSON."""
     if isinstance(value, dict):
@@ -270,7 +295,9 @@ def evaluate_model(run: Run, data: PreparedData, classifiers: Classifiers | str 
       etc. on every window of the split, padded ones included, as a labelled extra;
     - ``quat_norm_*`` of the de-normalised rotations before renormalisation;
     - ``nn_train_*``: distance to the nearest training window, for generated and for real
-      windows (a generated / real ratio well below 1 means copying).
+      windows (a generated / real ratio well below 1 means copying);
+    - ``jitter_ratio_ci95``, ``foot_skating_ratio_ci95``, ``nn_train_ratio_ci95``: 95% intervals
+      of those ratios, resampling whole clips (``_ratio_intervals``).
 
     ``features_path`` writes ``real`` and ``generated`` content features ``[N, D]`` (and the
     style ones, and each row's clip) to an ``.npz``; ``fid(real, generated)`` recomputes ``fid``.
@@ -304,8 +331,9 @@ def evaluate_model(run: Run, data: PreparedData, classifiers: Classifiers | str 
     train_content, train_style = classifiers.features(train_unpadded.windows)
     gen_pred, real_pred = classifiers.predict(gen.raw), classifiers.predict(reference.windows)
 
-    gen_motion = _motion(gen.raw, joint_positions(gen.raw))
-    real_motion = _motion(reference.windows, joint_positions(reference.windows))
+    gen_positions, real_positions = joint_positions(gen.raw), joint_positions(reference.windows)
+    gen_motion = _motion(gen.raw, gen_positions)
+    real_motion = _motion(reference.windows, real_positions)
     everything = data.windows(split)
     all_motion = _motion(everything.windows, joint_positions(everything.windows))
 
@@ -351,6 +379,10 @@ def evaluate_model(run: Run, data: PreparedData, classifiers: Classifiers | str 
         if key in ("jitter", "foot_skating"):
             metrics[f"{key}_ratio"] = _ratio(gen_motion[key], real_motion[key])
             metrics[f"{key}_ratio_all_windows"] = _ratio(gen_motion[key], all_motion[key])
+    metrics |= _ratio_intervals(
+        {"positions": gen_positions, "contacts": gen.raw[..., CONTACT_CHANNELS], "nn": nn_gen},
+        {"positions": real_positions, "contacts": reference.windows[..., CONTACT_CHANNELS], "nn": nn_real},
+        groups, n_boot, seed)
     previous = start
     for stage, mark in marks.items():  # where the time went: classifiers, sampling, features, scores
         metrics[f"seconds_{stage}"], previous = mark - previous, mark

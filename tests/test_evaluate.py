@@ -149,3 +149,25 @@ def test_the_committed_headline_numbers_are_what_the_pretrained_model_gives(xia:
         assert metrics[key] == pytest.approx(committed[key], rel=1e-3), key
     for key in ("content_accuracy", "style_accuracy"):
         assert metrics[key] == pytest.approx(committed[key], abs=0.02), key
+    for key in ("jitter_ratio", "foot_skating_ratio", "nn_train_ratio"):  # intervals: fewer replicates here
+        low, high = metrics[f"{key}_ci95"]
+        assert low <= committed[key] <= high and len(committed[f"{key}_ci95"]) == 2, key
+
+
+def test_ratio_intervals_are_exact_where_every_replicate_has_the_same_ratio():
+    """Generated = real scaled by 2 (positions) and by 0.5 (nearest distances): every whole-clip
+    replicate has the same ratios, so the intervals collapse onto them."""
+    rng = np.random.default_rng(0)
+    positions = rng.normal(size=(12, 32, 31, 3)).cumsum(1)
+    contacts = (rng.random((12, 32, 4)) > 0.4).astype(float)
+    nn = rng.random(12) + 1.0
+    clips = np.repeat(np.arange(4), 3)
+    real = {"positions": positions, "contacts": contacts, "nn": nn}
+    gen = {"positions": 2 * positions, "contacts": contacts, "nn": 0.5 * nn}
+    intervals = E._ratio_intervals(gen, real, (clips, clips), n_boot=50, seed=0)
+    assert intervals["jitter_ratio_ci95"] == pytest.approx([2.0, 2.0])
+    assert intervals["foot_skating_ratio_ci95"] == pytest.approx([2.0, 2.0])
+    assert intervals["nn_train_ratio_ci95"] == pytest.approx([0.5, 0.5])
+    noisy = {**gen, "nn": gen["nn"] * rng.uniform(0.5, 1.5, 12)}
+    low, high = E._ratio_intervals(noisy, real, (clips, clips), n_boot=50, seed=0)["nn_train_ratio_ci95"]
+    assert low < noisy["nn"].mean() / nn.mean() < high
