@@ -9,6 +9,9 @@
   ``tests/golden/`` for 8 clips and 2 punch-release entries, and always checked. When
   ``SMLIB_REFERENCE`` names the full reference folder (``reference_features_*.npz``,
   ``xia_full.info``, ``SHA256SUMS``), all 56 clips and 8 punch entries are checked as well.
+- ``xia``: the prepared data (prepared once per session from the BVH files, in a fresh cache),
+  ``classifiers``: the two evaluation classifiers trained briefly on it, ``clips``: three raw
+  clips of different styles. Tests must not modify them.
 """
 
 from __future__ import annotations
@@ -73,6 +76,28 @@ def bvh_dir() -> Path:
         return ensure_xia()
     except DataError as error:
         _no_data(f"could not download the Xia BVH data: {error}")
+
+
+@pytest.fixture(scope="session")
+def xia(bvh_dir: Path, tmp_path_factory):
+    from smlib.data import load_dataset
+
+    return load_dataset(bvh_dir, progress=False, cache_dir=tmp_path_factory.mktemp("prepared"))
+
+
+@pytest.fixture(scope="session")
+def classifiers(xia, tmp_path_factory):
+    from smlib.classifiers import train_classifiers
+
+    return train_classifiers(xia, steps=40, seed=0, path=tmp_path_factory.mktemp("cls") / "classifiers.pt")
+
+
+@pytest.fixture(scope="session")
+def clips(bvh_dir: Path) -> dict[str, np.ndarray]:
+    from smlib.bvh import read_bvh
+    from smlib.features import motion_to_features
+
+    return {n: motion_to_features(read_bvh(bvh_dir / f"{n}.bvh")) for n in ("neutral_01_000", "old_13_000", "angry_18_000")}
 
 
 @pytest.fixture(scope="session")

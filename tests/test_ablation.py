@@ -15,7 +15,7 @@ import pytest
 from smlib import ablation as A
 from smlib import losses
 from smlib.cli import main
-from smlib.data import PreparedData, load_dataset
+from smlib.data import PreparedData
 from smlib.errors import CheckpointError, SmlibError
 from smlib.evaluate import fid
 from smlib.diffusion import Diffusion
@@ -150,11 +150,6 @@ def test_summary_over_seeds_and_the_comparison_with_the_paper():
 
 
 # ----------------------------------------------------------------------------- the quick study
-
-
-@pytest.fixture(scope="module")
-def xia(bvh_dir: Path, tmp_path_factory) -> PreparedData:
-    return load_dataset(bvh_dir, progress=False, cache_dir=tmp_path_factory.mktemp("prepared"))
 
 
 @pytest.fixture(scope="module")

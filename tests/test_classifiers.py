@@ -10,18 +10,8 @@ import pytest
 import torch
 
 import smlib.classifiers as E
-from smlib.data import PreparedData, load_dataset
+from smlib.data import PreparedData
 from smlib.errors import CheckpointError
-
-
-@pytest.fixture(scope="module")
-def xia(bvh_dir: Path, tmp_path_factory) -> PreparedData:
-    return load_dataset(bvh_dir, progress=False, cache_dir=tmp_path_factory.mktemp("prepared"))
-
-
-@pytest.fixture(scope="module")
-def classifiers(xia: PreparedData, tmp_path_factory) -> E.Classifiers:
-    return E.train_classifiers(xia, steps=40, seed=0, path=tmp_path_factory.mktemp("cls") / "classifiers.pt")
 
 
 def test_classifier_features_do_not_depend_on_the_batch():

@@ -12,40 +12,18 @@ import torch
 
 from smlib import editing
 from smlib.bvh import read_bvh
-from smlib.diffusion import Diffusion
 from smlib.errors import DataError, SmlibError
-from smlib.features import motion_to_features
-from smlib.models import Denoiser, ModelConfig
 from smlib.normalize import Normalizer
-from smlib.recipe import TrainConfig
-from smlib.runs import Run
 from smlib.windows import make_windows
+from tiny import tiny_run
 
 SOURCE = "neutral_01_000.bvh"
 
 
-def tiny_run(normalizer: Normalizer, seed: int = 0, root_frame: str = "local") -> Run:
-    cfg = ModelConfig(n_channels=len(normalizer.active), prediction="x0", preconditioning="edm", width=16,
-                      width_mult=(1, 2), n_heads=2, norm_groups=4, cond_dim=32, time_dim=16, head_width=16,
-                      attention_levels=(), root_frame=root_frame)
-    diffusion = Diffusion("linear", 1000)
-    torch.manual_seed(seed)
-    model = Denoiser(cfg, diffusion)
-    with torch.no_grad():  # move off the zero-initialised heads so outputs depend on the inputs
-        for p in model.parameters():
-            p.add_(0.05 * torch.randn_like(p))
-    return Run(model=model.eval(), diffusion=diffusion, normalizer=normalizer, config=TrainConfig(model=cfg),
-               step=0, history={}, data_hash="tiny", path=None)
-
-
-@pytest.fixture(scope="module")
-def clips(bvh_dir):
-    return {n: motion_to_features(read_bvh(bvh_dir / f"{n}.bvh")) for n in ("neutral_01_000", "old_13_000", "angry_18_000")}
-
-
 @pytest.fixture(scope="module")
 def run(clips):
-    return tiny_run(Normalizer.fit(np.concatenate([make_windows(c) for c in clips.values()])))
+    return tiny_run(Normalizer.fit(np.concatenate([make_windows(c) for c in clips.values()])),
+                    prediction="x0", preconditioning="edm", root_frame="local")
 
 
 def test_load_clip_names_a_missing_file_and_another_skeleton(tmp_path, bvh_dir):

@@ -13,23 +13,13 @@ import torch
 import smlib.evaluate as E
 import smlib.train as T
 from smlib.cli import main
-from smlib.data import PreparedData, load_dataset
+from smlib.data import PreparedData
 from smlib.diffusion import Diffusion
 from smlib.errors import CheckpointError
 from smlib.models import Denoiser, ModelConfig
 
 TINY = ModelConfig(width=16, width_mult=(1, 2), attention_levels=(), mid_attention=False, n_heads=2,
                    cond_dim=32, head_width=16, norm_groups=8, disc_width=16)
-
-
-@pytest.fixture(scope="module")
-def xia(bvh_dir: Path, tmp_path_factory) -> PreparedData:
-    return load_dataset(bvh_dir, progress=False, cache_dir=tmp_path_factory.mktemp("prepared"))
-
-
-@pytest.fixture(scope="module")
-def classifiers(xia: PreparedData, tmp_path_factory) -> E.Classifiers:
-    return E.train_classifiers(xia, steps=40, seed=0, path=tmp_path_factory.mktemp("cls") / "classifiers.pt")
 
 
 @pytest.fixture(scope="module")

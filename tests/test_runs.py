@@ -4,21 +4,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from smlib import train as T
-from smlib.data import PreparedData, load_dataset
+from smlib.data import PreparedData
 from smlib.errors import CheckpointError
 from tiny import states_equal, subset, tiny_config
-
-
-@pytest.fixture(scope="module")
-def xia(bvh_dir: Path, tmp_path_factory) -> PreparedData:
-    return load_dataset(bvh_dir, progress=False, cache_dir=tmp_path_factory.mktemp("prepared"))
 
 
 @pytest.fixture(scope="module")

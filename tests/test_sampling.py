@@ -11,36 +11,14 @@ from smlib.bvh import read_bvh
 from smlib.cli import main
 from smlib.diffusion import Diffusion
 from smlib.errors import SmlibError
-from smlib.features import motion_to_features
-from smlib.models import Denoiser, ModelConfig
 from smlib.normalize import Normalizer
 from smlib.postprocess import remove_foot_skating
-from smlib.recipe import TrainConfig
 from smlib.files import to_storable
 from smlib.runs import CHECKPOINT_FORMAT, Run, save_checkpoint
 from smlib.windows import make_windows
+from tiny import tiny_run
 
 SOURCE = "neutral_01_000.bvh"
-
-
-def tiny_run(normalizer: Normalizer, multitask: bool = True, seed: int = 0) -> Run:
-    n_rot = len(normalizer.active)
-    model_cfg = ModelConfig(n_channels=n_rot if multitask else n_rot + 4, multitask=multitask, width=16,
-                            width_mult=(1, 2), n_heads=2, norm_groups=4, cond_dim=32, time_dim=16,
-                            head_width=16, attention_levels=())
-    torch.manual_seed(seed)
-    model = Denoiser(model_cfg)
-    with torch.no_grad():  # move off the zero-initialised heads so outputs depend on the inputs
-        for p in model.parameters():
-            p.add_(0.05 * torch.randn_like(p))
-    cfg = TrainConfig(model=model_cfg)
-    return Run(model=model.eval(), diffusion=Diffusion("linear", 1000), normalizer=normalizer, config=cfg,
-               step=0, history={}, data_hash="tiny", path=None)
-
-
-@pytest.fixture(scope="module")
-def clips(bvh_dir):
-    return {n: motion_to_features(read_bvh(bvh_dir / f"{n}.bvh")) for n in ("neutral_01_000", "old_13_000", "angry_18_000")}
 
 
 @pytest.fixture(scope="module")

@@ -16,16 +16,11 @@ import torch
 
 from smlib import cli, losses
 from smlib import train as T
-from smlib.data import PreparedData, load_dataset
+from smlib.data import PreparedData
 from smlib.windows import WindowSet
 from smlib.errors import CheckpointError, DataError, SmlibError
 from smlib.models import Denoiser, ModelConfig
 from tiny import TINY, states_equal, subset, tiny_config
-
-@pytest.fixture(scope="module")
-def xia(bvh_dir: Path, tmp_path_factory) -> PreparedData:
-    return load_dataset(bvh_dir, progress=False, cache_dir=tmp_path_factory.mktemp("prepared"))
-
 
 @pytest.fixture(scope="module")
 def small(xia: PreparedData) -> PreparedData:
