@@ -206,6 +206,20 @@ def _backed(token: str, value: float, known: list[float]) -> bool:
     return any(abs(v - value) <= tolerance or abs(100 * v - value) <= tolerance for v in known)
 
 
+def _sentences(text: str) -> list[str]:
+    """Sentences of markdown whose lines are wrapped: a paragraph's lines are joined before it is
+    split at sentence ends; a table row, a list item and a heading each start a new unit."""
+    units: list[str] = []
+    for line in text.splitlines():
+        stripped = line.strip()
+        starts_unit = not stripped or re.match(r"(\||[-*+] |\d+\. |#)", stripped)
+        if starts_unit or not units:
+            units.append(stripped)
+        else:
+            units[-1] += " " + stripped
+    return [s for unit in units for s in re.split(r"(?<=[.!?])\s+", unit) if s]
+
+
 def unbacked_numbers(notebook: dict, results_text: str = "") -> list[str]:
     """Measured-looking numbers in the notebook's markdown that neither its outputs nor ``results_text``
     contain (to the number's own precision; a percentage may come from a fraction).
@@ -222,7 +236,7 @@ def unbacked_numbers(notebook: dict, results_text: str = "") -> list[str]:
         text = _source(cell)
         for pattern in _STRIP:
             text = pattern.sub(" ", text)
-        for sentence in re.split(r"(?<=[.!?])\s+|\n", text):
+        for sentence in _sentences(text):
             if PAPER_WORDS.search(sentence):
                 continue
             for token, value in _numbers(sentence):

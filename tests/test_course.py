@@ -102,6 +102,12 @@ def test_unbacked_numbers_flags_a_number_no_output_prints():
     assert unbacked_numbers(notebook) == []  # a percentage may come from a fraction
 
 
+def test_wrapped_lines_are_one_sentence_so_a_paper_mention_covers_them():
+    notebook = {"cells": [_cell("markdown", "The paper's FIDs come from its own\nclassifier on the 572-file release.\n\n"
+                                            "| row | 123 |\n- a list item 456")]}
+    assert [p.split(": ")[1].split(" ")[0] for p in unbacked_numbers(notebook)] == ["123", "456"]
+
+
 def test_cli_names_the_notebook_with_unbalanced_markers(tmp_path):
     notebook = _notebook()
     notebook["cells"][2]["source"] = f"{BEGIN}\nreturn 2 * x\n"

@@ -36,6 +36,13 @@ def test_every_number_in_the_narration_is_backed_by_an_output_or_a_results_file(
     assert unbacked_numbers(notebook, results_text(path.parent.parent)) == []
 
 
+@pytest.mark.parametrize("document", ["README.md", "docs/results.md"])
+def test_every_measured_number_in_the_results_documents_is_in_a_results_file(document):
+    text = (NOTEBOOKS[0].parent.parent / document).read_text(encoding="utf-8")
+    as_notebook = {"cells": [{"cell_type": "markdown", "metadata": {}, "source": text}]}
+    assert unbacked_numbers(as_notebook, results_text(NOTEBOOKS[0].parent.parent)) == []
+
+
 TAUGHT = re.compile(r"notebooks/(\d\d),\s+sections?\s+(\d+[a-z]?)(?:-(\d+))?")
 HEADING = re.compile(r"^#{2,3}\s+(\d+[a-z]?)[.\s]", re.M)
 
