@@ -1,0 +1,101 @@
+"""What the denoiser and the discriminator of a trained run do at each noise level.
+
+- ``denoising_error``: the RMS error of the one-step clean estimate ``x0_hat`` of real unpadded
+  windows (held-out by default) noised to level t, next to the input's own noise
+  ``sqrt(1 - alpha_bar_t)`` (``smlib.evaluate.denoising_error``).
+- ``discriminator``: with a FULL run folder (the training checkpoint, which keeps D), D's mean
+  score on the real training windows, on the real held-out windows, and on the estimates
+  ``x0_hat`` of the training windows noised to each level, shown to D exactly as in training
+  (clamped, decoded root, contacts as 0/1).
+
+    python benchmarks/bench_denoiser.py --out results/denoising_error.json
+    python benchmarks/bench_denoiser.py --checkpoint runs/cpu --discriminator \\
+        --out results/discriminator_by_noise.json
+
+The packaged model is the EMA weights only (no D): ``--discriminator`` needs the training run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
+
+from smlib.data import load_dataset  # noqa: E402
+from smlib.evaluate import denoising_error, jsonable  # noqa: E402
+from smlib.files import atomic_write_json  # noqa: E402
+from smlib.models import Discriminator  # noqa: E402
+from smlib.runs import load_checkpoint, load_run  # noqa: E402
+from smlib.train import diffused_channels, hard_contacts  # noqa: E402
+
+ERROR_TIMESTEPS = (0, 5, 10, 25, 50, 100, 150, 200, 300, 400, 500, 700, 850, 999)
+D_TIMESTEPS = (0, 25, 100, 250, 500, 750, 999)
+
+
+@torch.no_grad()
+def discriminator_scores(run_dir: Path, data, timesteps=D_TIMESTEPS, seed: int = 0) -> dict:
+    """D's mean scores: real training windows, real held-out windows, estimates at each level."""
+    state = load_checkpoint(run_dir)
+    if "disc" not in state:
+        raise SystemExit(f"{run_dir}: no discriminator in this checkpoint (the training run folder has it)")
+    run = load_run(run_dir)
+    model_cfg = run.config.model
+    disc = Discriminator(model_cfg)
+    disc.load_state_dict(state["disc"])
+    disc.eval()
+    clip, multitask = run.config.clip_x0, model_cfg.multitask
+
+    def judge(split: str, t: int | None) -> float:
+        dataset = data.dataset(split)
+        x0, root = diffused_channels(run.normalizer, dataset.x, multitask)
+        contacts, style, content = dataset.contacts, dataset.styles, dataset.contents
+        if t is None:
+            return float(disc(x0.clamp(-clip, clip), root, contacts, style, content).mean())
+        t_batch = torch.full((len(x0),), t, dtype=torch.long)
+        noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(seed))
+        x_t = run.diffusion.q_sample(x0, t_batch, noise)
+        out = run.model(x_t, t_batch, style, content)
+        x0_hat = run.diffusion.convert(out[run.model.prediction], x_t, t_batch, run.model.prediction, "x0")
+        decoded = (run.normalizer.integrate_root(out["root"], out["root_velocity"], model_cfg.root_frame)
+                   if "root_velocity" in out else out["root"])
+        return float(disc(x0_hat.clamp(-clip, clip), decoded, hard_contacts(out["contacts"]), style, content).mean())
+
+    return {"windows": f"training windows ({len(data.train)}), held-out windows ({len(data.heldout)})",
+            "d_real": judge("train", None), "d_heldout_real": judge("heldout", None),
+            "d_fake_by_t": {str(t): judge("train", t) for t in timesteps}}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", help="RUN_DIR (default: the packaged pretrained model)")
+    parser.add_argument("--discriminator", action="store_true", help="score D instead (needs a full run folder)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", help="write the result here (JSON)")
+    args = parser.parse_args()
+    data = load_dataset(None, progress=False)
+    name = "pretrained/cpu" if args.checkpoint is None else Path(args.checkpoint).name
+    if args.discriminator:
+        if args.checkpoint is None:
+            raise SystemExit("--discriminator needs --checkpoint RUN_DIR (the training run, which keeps D)")
+        result = {"checkpoint": name, **discriminator_scores(Path(args.checkpoint), data, seed=args.seed)}
+        print(f"D(real train) {result['d_real']:.3f}  D(real held-out) {result['d_heldout_real']:.3f}  "
+              + "  ".join(f"D(x0_hat, t={t}) {v:.3f}" for t, v in result["d_fake_by_t"].items()))
+    else:
+        reference = data.heldout.unpadded()
+        error = denoising_error(load_run(args.checkpoint), reference, ERROR_TIMESTEPS, seed=args.seed)
+        result = {"checkpoint": name, "reference": f"held-out, unpadded windows ({len(reference)})",
+                  "seed": args.seed, **{k: v.tolist() for k, v in error.items()}}
+        print(f"{'t':>5} {'x0 error':>9} {'input noise':>12}")
+        for t, e, n in zip(result["timesteps"], result["error"], result["input_noise"]):
+            print(f"{t:5d} {e:9.4f} {n:12.4f}{'' if e < n else '   (not below the input noise)'}")
+    if args.out:
+        atomic_write_json(args.out, jsonable(result))
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
