@@ -64,7 +64,8 @@ def discriminator_scores(run_dir: Path, data, timesteps=D_TIMESTEPS, seed: int =
                    if "root_velocity" in out else out["root"])
         return float(disc(x0_hat.clamp(-clip, clip), decoded, hard_contacts(out["contacts"]), style, content).mean())
 
-    return {"windows": f"training windows ({len(data.train)}), held-out windows ({len(data.heldout)})",
+    return {"windows": f"training windows ({len(data.train)})", "heldout_windows": f"held-out windows ({len(data.heldout)})",
+            "fake": "the one-step estimate x0_hat of each training window noised to level t, shown to D as in training",
             "d_real": judge("train", None), "d_heldout_real": judge("heldout", None),
             "d_fake_by_t": {str(t): judge("train", t) for t in timesteps}}
 
