@@ -1,14 +1,19 @@
 """What the denoiser and the discriminator of a trained run do at each noise level.
 
-- ``denoising_error``: the RMS error of the one-step clean estimate ``x0_hat`` of real unpadded
-  windows (held-out by default) noised to level t, next to the input's own noise
-  ``sqrt(1 - alpha_bar_t)`` (``smlib.evaluate.denoising_error``).
-- ``discriminator``: with a FULL run folder (the training checkpoint, which keeps D), D's mean
-  score on the real training windows, on the real held-out windows, and on the estimates
-  ``x0_hat`` of the training windows noised to each level, shown to D exactly as in training
-  (clamped, decoded root, contacts as 0/1).
+- the x0 error: the RMS error of the one-step clean estimate ``x0_hat`` of the real unpadded
+  held-out windows noised to level t, next to the input's own noise ``sqrt(1 - alpha_bar_t)``
+  (``smlib.evaluate.denoising_error``). ``--label`` names the entry written into ``--out``;
+  the other entries of an existing file are kept (the committed file's first-landing entry was
+  measured by the first landing's code, whose checkpoint format this smlib no longer reads).
+- ``--discriminator``: with a FULL run folder (the training checkpoint, which keeps D), D's mean
+  score on the real training windows, on the real held-out windows, and on the one-step
+  estimates of the training windows noised to each level, made by the online (not the EMA)
+  denoiser as in training and shown to D as in training (clamped to the clip range, decoded
+  root, contacts as 0/1, the clips' labels). Unlike training, the denoiser gets every label (no
+  label dropout) and one noise per window.
 
-    python benchmarks/bench_denoiser.py --out results/denoising_error.json
+    python benchmarks/bench_denoiser.py --label "EDM + filter skip (this landing)" \\
+        --out results/denoising_error.json
     python benchmarks/bench_denoiser.py --checkpoint runs/cpu --discriminator \\
         --out results/discriminator_by_noise.json
 
@@ -18,6 +23,7 @@ The packaged model is the EMA weights only (no D): ``--discriminator`` needs the
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -28,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a sourc
 from smlib.data import load_dataset  # noqa: E402
 from smlib.evaluate import denoising_error, jsonable  # noqa: E402
 from smlib.files import atomic_write_json  # noqa: E402
-from smlib.models import Discriminator  # noqa: E402
+from smlib.models import Denoiser, Discriminator  # noqa: E402
 from smlib.runs import load_checkpoint, load_run  # noqa: E402
 from smlib.train import diffused_channels, hard_contacts  # noqa: E402
 
@@ -46,20 +52,27 @@ def discriminator_scores(run_dir: Path, data, timesteps=D_TIMESTEPS, seed: int =
     model_cfg = run.config.model
     disc = Discriminator(model_cfg)
     disc.load_state_dict(state["disc"])
+    online = Denoiser(model_cfg, run.diffusion)  # D was trained against the online weights, not the EMA's
+    online.load_state_dict(state["model"])
     disc.eval()
+    online.eval()
     clip, multitask = run.config.clip_x0, model_cfg.multitask
 
     def judge(split: str, t: int | None) -> float:
         dataset = data.dataset(split)
         x0, root = diffused_channels(run.normalizer, dataset.x, multitask)
         contacts, style, content = dataset.contacts, dataset.styles, dataset.contents
+        if not multitask:  # a model without heads is judged on its diffused channels alone
+            root = contacts = None
         if t is None:
             return float(disc(x0.clamp(-clip, clip), root, contacts, style, content).mean())
         t_batch = torch.full((len(x0),), t, dtype=torch.long)
         noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(seed))
         x_t = run.diffusion.q_sample(x0, t_batch, noise)
-        out = run.model(x_t, t_batch, style, content)
-        x0_hat = run.diffusion.convert(out[run.model.prediction], x_t, t_batch, run.model.prediction, "x0")
+        out = online(x_t, t_batch, style, content)
+        x0_hat = run.diffusion.convert(out[online.prediction], x_t, t_batch, online.prediction, "x0")
+        if not multitask:
+            return float(disc(x0_hat.clamp(-clip, clip), None, None, style, content).mean())
         decoded = (run.normalizer.integrate_root(out["root"], out["root_velocity"], model_cfg.root_frame)
                    if "root_velocity" in out else out["root"])
         return float(disc(x0_hat.clamp(-clip, clip), decoded, hard_contacts(out["contacts"]), style, content).mean())
@@ -74,6 +87,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", help="RUN_DIR (default: the packaged pretrained model)")
     parser.add_argument("--discriminator", action="store_true", help="score D instead (needs a full run folder)")
+    parser.add_argument("--label", default="this model", help="the entry of the x0-error file to write")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", help="write the result here (JSON)")
     args = parser.parse_args()
@@ -88,11 +102,13 @@ def main() -> None:
     else:
         reference = data.heldout.unpadded()
         error = denoising_error(load_run(args.checkpoint), reference, ERROR_TIMESTEPS, seed=args.seed)
-        result = {"checkpoint": name, "reference": f"held-out, unpadded windows ({len(reference)})",
-                  "seed": args.seed, **{k: v.tolist() for k, v in error.items()}}
+        entry = {"checkpoint": name, **{k: v.tolist() for k, v in error.items()}}
         print(f"{'t':>5} {'x0 error':>9} {'input noise':>12}")
-        for t, e, n in zip(result["timesteps"], result["error"], result["input_noise"]):
+        for t, e, n in zip(entry["timesteps"], entry["error"], entry["input_noise"]):
             print(f"{t:5d} {e:9.4f} {n:12.4f}{'' if e < n else '   (not below the input noise)'}")
+        previous = json.loads(Path(args.out).read_text()) if args.out and Path(args.out).is_file() else {}
+        result = {**previous, "reference": f"held-out, unpadded windows ({len(reference)})", "seed": args.seed,
+                  args.label: entry}
     if args.out:
         atomic_write_json(args.out, jsonable(result))
         print(f"wrote {args.out}")

@@ -206,6 +206,11 @@ def _backed(token: str, value: float, known: list[float]) -> bool:
     return any(abs(v - value) <= tolerance or abs(100 * v - value) <= tolerance for v in known)
 
 
+#: A sentence ends at . ! or ? before a space, but not after an abbreviation ("Eq. 12", "et al. 2022").
+_SENTENCE_END = re.compile(r"(?<!\bEq\.)(?<!\bEqs\.)(?<!\bal\.)(?<!\bSec\.)(?<!\bFig\.)(?<!\be\.g\.)(?<!\bi\.e\.)"
+                           r"(?<!\bvs\.)(?<!\bcf\.)(?<=[.!?])\s+")
+
+
 def _sentences(text: str) -> list[str]:
     """Sentences of markdown whose lines are wrapped: a paragraph's lines are joined before it is
     split at sentence ends; a table row, a list item and a heading each start a new unit."""
@@ -213,11 +218,11 @@ def _sentences(text: str) -> list[str]:
     for line in text.splitlines():
         stripped = line.strip()
         starts_unit = not stripped or re.match(r"(\||[-*+] |\d+\. |#)", stripped)
-        if starts_unit or not units:
+        if starts_unit or not units or units[-1].startswith("#"):  # a heading is a unit of its own
             units.append(stripped)
         else:
             units[-1] += " " + stripped
-    return [s for unit in units for s in re.split(r"(?<=[.!?])\s+", unit) if s]
+    return [s for unit in units for s in _SENTENCE_END.split(unit) if s]
 
 
 def unbacked_numbers(notebook: dict, results_text: str = "") -> list[str]:

@@ -3,7 +3,7 @@ that load with ``torch.load(weights_only=True)`` (``to_storable`` / ``to_numpy``
 
 Every file smlib writes (prepared data, checkpoints, classifiers, metrics, histories, figures)
 goes through one helper: the content is written to a temporary file in the same folder (named
-with the process id, so two processes never share one), flushed to disk, then renamed over the
+with the process id and a random tag, so two writers never share one), flushed to disk, then renamed over the
 target with ``os.replace``. A crash at any moment leaves the old file or the new one, never a
 partial one.
 """
@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import uuid
 from pathlib import Path
 from typing import IO, Any, Callable, Iterator
 
@@ -29,7 +30,7 @@ def atomic_destination(path: str | os.PathLike) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
     try:
         yield tmp
         os.replace(tmp, path)

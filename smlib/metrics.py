@@ -166,7 +166,9 @@ def bootstrap_ci(metric: Callable[[np.ndarray, np.ndarray], float], feat_a: Any,
 
     Resampling duplicates points, which by itself inflates FID (fewer distinct samples); the
     replicates are therefore re-centred on the point estimate (bootstrap bias correction)
-    before taking percentiles, so the interval describes the sampling spread. ``floor`` bounds
+    before taking percentiles, so the interval describes the sampling spread; replicates that are
+    not finite (a ratio whose drawn denominator is 0) are left out. With few clips (16 held-out
+    here) a percentile interval is itself rough, and likely too narrow. ``floor`` bounds
     the interval below for metrics that cannot go lower (FID >= 0). Taught in notebooks/07, section 5.
     """
     a, b = _check_pair(feat_a, feat_b)
@@ -186,6 +188,9 @@ def bootstrap_ci(metric: Callable[[np.ndarray, np.ndarray], float], feat_a: Any,
         if len(rows_a) >= 2 and len(rows_b) >= 2:  # a draw may miss one set's clips entirely
             replicates.append(metric(a[rows_a], b[rows_b]))
     replicates = np.array(replicates)
+    replicates = replicates[np.isfinite(replicates)]  # e.g. a ratio whose drawn denominator is 0
+    if not len(replicates) or not np.isfinite(point):
+        return float("nan"), float("nan")
     replicates = replicates - (replicates.mean() - point)
     tail = 100.0 * (1.0 - level) / 2.0
     low, high = np.percentile(replicates, [tail, 100.0 - tail])

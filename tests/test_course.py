@@ -106,6 +106,10 @@ def test_wrapped_lines_are_one_sentence_so_a_paper_mention_covers_them():
     notebook = {"cells": [_cell("markdown", "The paper's FIDs come from its own\nclassifier on the 572-file release.\n\n"
                                             "| row | 123 |\n- a list item 456")]}
     assert [p.split(": ")[1].split(" ")[0] for p in unbacked_numbers(notebook)] == ["123", "456"]
+    heading = {"cells": [_cell("markdown", "## Section 3\nThe model scores 4.2719.")]}
+    assert len(unbacked_numbers(heading)) == 1  # the heading's "section 3" does not exempt the next line
+    cited = {"cells": [_cell("markdown", "Song et al. 2021 report 3.33 with it.")]}
+    assert unbacked_numbers(cited) == []  # one sentence, so the citation covers its number
 
 
 def test_cli_names_the_notebook_with_unbalanced_markers(tmp_path):

@@ -62,7 +62,7 @@ def test_prepared_save_load_round_trip(prepared, tmp_path):
         for key, value in vars(getattr(prepared, split)).items():
             assert np.array_equal(getattr(getattr(again, split), key), value)
     assert np.array_equal(again.normalizer.std, prepared.normalizer.std)
-    assert again.data_hash == "synthetic" and not list(tmp_path.glob(".*.tmp"))
+    assert again.data_hash == "synthetic" and not list(tmp_path.glob(".*.tmp*"))
     assert D.load_dataset(path).counts() == prepared.counts()
 
 

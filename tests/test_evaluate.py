@@ -133,15 +133,14 @@ def test_the_committed_headline_numbers_are_what_the_pretrained_model_gives(xia:
                            .read_text())
     run = T.load_run()
     metrics = E.evaluate_model(run, xia, None, sampling_steps=committed["sampling_steps"], seed=committed["seed"],
-                               final_timestep=committed["final_timestep"], n_boot=10, say=lambda *a: None)
+                               final_timestep=committed["final_timestep"], n_boot=200, say=lambda *a: None)
     assert metrics["n_generated"] == committed["n_generated"] and metrics["data_hash"] == committed["data_hash"]
     for key in ("fid", "style_fid", "jitter", "foot_skating", "nn_train_ratio", "quat_norm_abs_error", "root_speed"):
         assert metrics[key] == pytest.approx(committed[key], rel=1e-3), key
     for key in ("content_accuracy", "style_accuracy"):
         assert metrics[key] == pytest.approx(committed[key], abs=0.02), key
-    for key in ("jitter_ratio", "foot_skating_ratio", "nn_train_ratio"):  # intervals: fewer replicates here
-        low, high = metrics[f"{key}_ci95"]
-        assert low <= committed[key] <= high and len(committed[f"{key}_ci95"]) == 2, key
+    for key in [k for k in committed if k.endswith("_ci95")]:  # the committed run used 200 replicates
+        assert metrics[key] == pytest.approx(committed[key], rel=1e-6, abs=1e-9), key
 
 
 def test_ratio_intervals_are_exact_where_every_replicate_has_the_same_ratio():

@@ -211,3 +211,14 @@ def test_seam_peaks_sees_one_bad_frame_that_the_mean_hides():
 def test_accuracy_counts_matches_and_is_nan_without_labels():
     assert E.accuracy(np.array([1, 2, 3]), np.array([1, 0, 3])) == pytest.approx(2 / 3)
     assert np.isnan(E.accuracy(np.array([]), np.array([])))
+
+
+def test_bootstrap_leaves_out_replicates_that_are_not_finite():
+    """A ratio whose resampled denominator is 0 gives inf; the interval comes from the other draws."""
+    a = np.arange(8.0)[:, None]
+    b = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0, 4.0])[:, None]
+    ratio = lambda x, y: float(x.mean() / y.mean())  # noqa: E731
+    with np.errstate(divide="ignore"):
+        low, high = E.bootstrap_ci(ratio, a, b, n_boot=200, seed=0, groups_a=np.repeat([0, 1], 4),
+                                   groups_b=np.repeat([0, 1], 4))
+    assert np.isfinite(low) and np.isfinite(high) and low <= ratio(a, b) <= high

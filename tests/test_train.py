@@ -133,7 +133,7 @@ def test_non_finite_loss_stops_with_step_and_term(small, tmp_path, monkeypatch):
     with pytest.raises(T.TrainingError, match=r"step 5: non-finite loss term\(s\) foot=nan.*step 3"):
         T.train(tiny_config(max_steps=8, checkpoint_every=3), small, tmp_path, progress=False)
     assert T.load_checkpoint(tmp_path)["step"] == 3
-    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+    assert not [p for p in tmp_path.iterdir() if ".tmp" in p.name]
 
 
 def test_alpha_bar_weighting_tames_the_physical_terms(small, tmp_path):
