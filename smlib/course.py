@@ -232,6 +232,9 @@ def unbacked_numbers(notebook: dict, results_text: str = "") -> list[str]:
     Checked: decimals and integers of three or more digits. Exempt: numbers in code spans or
     LaTeX, in links, years, and any number in a sentence (or table row) that quotes the paper or
     another publication (``PAPER_WORDS``). Method constants belong in code spans, e.g. `0.02`.
+    The check is loose for short numbers: with the results files' thousands of values, almost
+    any one- or two-decimal number below 10 is found somewhere; it catches drifted numbers with
+    more digits and integers of three or more digits.
     """
     known = [v for _, v in _numbers(_output_text(notebook) + "\n" + results_text)]
     problems = []
