@@ -596,6 +596,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sampler", choices=SAMPLERS, default="ddim", help="DDIM (--sampling-steps calls) or "
                                                                          "full-chain DDPM")
     parser.add_argument("--sampling-steps", type=int, help="DDIM steps (default 50; fast mode 10)")
+    parser.add_argument("--final-timestep", type=int, help="where DDIM's chain ends (default: recipe.FINAL_TIMESTEP, "
+                        f"{FINAL_TIMESTEP}; 0 walks it to the end)")
     parser.add_argument("--classifiers", help="classifiers.pt to use, or to train and write if absent "
                                               "(default: RUN_DIR/classifiers.pt, else a per-data cache file)")
     parser.add_argument("--dump-features", help="write the real and generated content features to this .npz")
@@ -616,9 +618,13 @@ def cli_main(args: argparse.Namespace) -> int:
     from smlib.data import load_dataset
     from smlib.runs import load_run
 
-    if args.sampler == "ddpm" and args.sampling_steps is not None:
-        raise EvaluationError("--sampling-steps applies to DDIM; DDPM walks every timestep of the chain")
+    if args.sampler == "ddpm" and (args.sampling_steps is not None or args.final_timestep is not None):
+        raise EvaluationError("--sampling-steps and --final-timestep apply to DDIM; DDPM walks every timestep "
+                              "of the chain")
     run = load_run(args.checkpoint, device=args.device)
+    last = run.diffusion.num_timesteps - 1
+    if args.final_timestep is not None and not 0 <= args.final_timestep < last:
+        raise EvaluationError(f"--final-timestep {args.final_timestep}: expected 0 to {last - 1}")
     data = load_dataset(args.data, validation="validation" in run.data_split, progress=False)
     steps = budget(50, 10) if args.sampling_steps is None else args.sampling_steps
     if args.transfer:
@@ -631,7 +637,7 @@ def cli_main(args: argparse.Namespace) -> int:
         return 0
     metrics = evaluate_model(run, data, args.classifiers, n_samples=args.n_samples, sampler=args.sampler,
                              sampling_steps=steps, seed=args.seed, features_path=args.dump_features,
-                             split=args.split, windows=args.windows)
+                             split=args.split, windows=args.windows, final_timestep=args.final_timestep)
     atomic_write_json(args.out, metrics)
     print(format_metrics(metrics))
     print(f"wrote {args.out}" + (f" and {args.dump_features}" if args.dump_features else ""))

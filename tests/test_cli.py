@@ -59,6 +59,8 @@ def test_every_option_has_help_and_shows_its_default(name):
     (["sample", "--transfer-from", "missing.bvh", "--out", "OUT"], "missing.bvh: no such file"),
     (["sample", "--sampler", "ddpm", "--sampling-steps", "10", "--out", "OUT"], "--sampling-steps applies to DDIM"),
     (["evaluate", "--checkpoint", "no/such/run"], "no/such/run"),
+    (["evaluate", "--final-timestep", "999", "--out", "OUT"], "--final-timestep 999: expected 0 to 998"),
+    (["evaluate", "--sampler", "ddpm", "--final-timestep", "0", "--out", "OUT"], "apply to DDIM"),
     (["prepare", "--data", "no/such/folder"], "no/such/folder: no such file or folder"),
     (["train", "--out", "OUT", "--set", "model.wdth=3"], "unknown key 'wdth'"),
 ])
