@@ -583,7 +583,9 @@ class Diffusion:
         With ``source`` (the source clip's labels, e.g. ``dict(style=s, content=c)``) the clip is
         instead DDIM-inverted under the source labels up to ``t0`` (deterministic, ``sampler="ddim"``)
         and regenerated under the target labels: with ``t0=1.0`` and the same labels it reconstructs
-        (``refine`` as in ``ddim_invert``). Taught in notebooks/06, section 5.
+        (``refine`` as in ``ddim_invert``). One clip ``x0 [1, D, T]`` with labels for B rows is
+        inverted once and regenerated B times (the inversion is deterministic, so B copies would
+        only repeat it). Taught in notebooks/06, section 5.
         """
         start = self.start_step(t0)
         if sampler == "ddpm":
@@ -596,6 +598,9 @@ class Diffusion:
         grid = self.timestep_grid(max(1, round(sampling_steps * (start + 1) / self.num_timesteps)), start)
         if source is not None:
             x_t = self.ddim_invert(model, x0, timesteps=grid, refine=refine, progress=progress, **source)
+            rows = next((len(v) for v in cond.values() if isinstance(v, Tensor) and v.dim() == 1), len(x_t))
+            if len(x_t) == 1 and rows > 1:
+                x_t = x_t.expand(rows, *x_t.shape[1:]).contiguous()
         else:
             x_t = self.q_sample(x0, start, noise, generator)
         return self._ddim_loop(model, x_t, grid, eta, clip_x0, generator, progress, callback, cond, inpaint)

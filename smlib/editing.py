@@ -93,7 +93,8 @@ def check_length(run: Run, n_frames: int, what: str = "the clip") -> None:
 class RootGuidance(nn.Module):
     """Reconstruction guidance on the root head: steer the pose so the root head follows a path.
 
-    ``target [B, 4, T - 1]`` are the wanted root steps in the model's root frame and units
+    ``target [B, 4, T - 1]`` (or ``[1, 4, T - 1]``, shared by every row) are the wanted root
+    steps in the model's root frame and units
     (``Normalizer.root_velocity``); ``mask [B, 1, T - 1]`` (optional) says which steps count.
     Each call runs the model with gradients on, measures the root head's squared error on the
     forward, left and turning steps, ``L = sum (v_hat(x_t) - target)^2``, and moves the clean
@@ -121,14 +122,13 @@ class RootGuidance(nn.Module):
         return {key: value.detach() for key, value in out.items()} | {"x0": out["x0"].detach() - self.scale * gradient}
 
 
-def _model(run: Run, guidance: float, target: Tensor | None, root_guidance: float,
-           mask: Tensor | None = None) -> nn.Module:
+def _model(run: Run, guidance: float, target: Tensor | None, root_guidance: float) -> nn.Module:
     """The denoiser wrapped in classifier-free guidance and/or root guidance, as asked."""
     model: nn.Module = run.model
     if guidance:
         model = ClassifierFreeGuidance(model, guidance, 0.0)
     if target is not None and root_guidance > 0:
-        model = RootGuidance(model, target, root_guidance, mask)
+        model = RootGuidance(model, target, root_guidance)
     return model
 
 
@@ -199,17 +199,18 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
         raise SmlibError("inversion needs the clip's own style: pass source_style= (e.g. 'neutral')")
     style_ids = parse_labels(style, STYLES, "style")
     device, B = run.device, len(style_ids)
-    x0, _ = run.encode(features)
-    x0 = x0.expand(B, -1, -1).contiguous()
+    x0, _ = run.encode(features)  # [1, D, T]
     cond = dict(style=torch.as_tensor(style_ids, device=device),
                 content=torch.full((B,), target_content, dtype=torch.long, device=device))
     source = None
-    if method == "inversion":
-        source = dict(style=torch.full((B,), named_style, dtype=torch.long, device=device),
-                      content=torch.full((B,), named_content if named_content is not None else target_content,
-                                         dtype=torch.long, device=device))
-    noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(int(seed))).to(device)
-    target = path_steps(run, np.repeat(root_of(features)[None], B, 0)) if root_guidance else None
+    if method == "inversion":  # inverted once, under the clip's own labels, then regenerated B times
+        source = dict(style=torch.tensor([named_style], device=device),
+                      content=torch.tensor([named_content if named_content is not None else target_content],
+                                           device=device))
+    else:
+        x0 = x0.expand(B, -1, -1).contiguous()
+    noise = torch.randn((B, *x0.shape[1:]), generator=torch.Generator().manual_seed(int(seed))).to(device)
+    target = path_steps(run, root_of(features)[None]) if root_guidance else None  # [1, 4, T-1]: every row's
     model = _model(run, guidance, target, root_guidance)
     result = run.diffusion.style_transfer(model, x0, t0, sampler="ddim", sampling_steps=sampling_steps,
                                           source=source, noise=noise, clip_x0=clip_x0, **cond)

@@ -393,6 +393,21 @@ def test_inversion_transfer_moves_the_clip_to_the_target_style(diffusion, labell
     assert half.std(0).max().item() < 1e-3 and 2.0 < half[:, 0].mean().item() < shift[:, 0].mean().item()
 
 
+def test_one_clip_is_inverted_once_and_regenerated_for_every_target_row(diffusion, labelled):
+    x0 = labelled.sample(1, seeded(36), style=torch.tensor([0]), content=torch.tensor([0]))
+    source = dict(style=torch.tensor([0]), content=torch.tensor([0]))
+    targets = dict(style=torch.tensor([0, 1, 1]), content=torch.tensor([0, 0, 1]))
+    calls = []
+    counting = lambda x, t, **cond: calls.append(len(x)) or labelled(x, t, **cond)  # noqa: E731
+    counting.prediction = labelled.prediction
+    once = diffusion.style_transfer(counting, x0, 0.5, sampling_steps=20, source=source, **targets).x0
+    inversion_calls = calls[: calls.index(3)]
+    assert inversion_calls and set(inversion_calls) == {1}  # the inversion ran on the one clip
+    copies = diffusion.style_transfer(labelled, x0.expand(3, -1), 0.5, sampling_steps=20,
+                                      source={k: v.expand(3) for k, v in source.items()}, **targets).x0
+    torch.testing.assert_close(once, copies)
+
+
 # --------------------------------------------------------------------------- bad input
 
 
