@@ -36,7 +36,7 @@ from smlib.evaluate import denoising_error, jsonable  # noqa: E402
 from smlib.files import atomic_write_json  # noqa: E402
 from smlib.models import Denoiser, Discriminator  # noqa: E402
 from smlib.runs import load_checkpoint, load_run  # noqa: E402
-from smlib.train import diffused_channels, hard_contacts  # noqa: E402
+from smlib.train import diffused_channels, discriminator_input, hard_contacts  # noqa: E402
 
 ERROR_TIMESTEPS = (0, 5, 10, 25, 50, 100, 150, 200, 300, 400, 500, 700, 850, 999)
 D_TIMESTEPS = (0, 25, 100, 250, 500, 750, 999)
@@ -45,10 +45,10 @@ D_TIMESTEPS = (0, 25, 100, 250, 500, 750, 999)
 @torch.no_grad()
 def discriminator_scores(run_dir: Path, data, timesteps=D_TIMESTEPS, seed: int = 0) -> dict:
     """D's mean scores: real training windows, real held-out windows, estimates at each level."""
-    state = load_checkpoint(run_dir)
+    run = load_run(run_dir)
+    state = load_checkpoint(run_dir)  # the full checkpoint: D and the online weights
     if "disc" not in state:
         raise SystemExit(f"{run_dir}: no discriminator in this checkpoint (the training run folder has it)")
-    run = load_run(run_dir)
     model_cfg = run.config.model
     disc = Discriminator(model_cfg)
     disc.load_state_dict(state["disc"])
@@ -56,26 +56,24 @@ def discriminator_scores(run_dir: Path, data, timesteps=D_TIMESTEPS, seed: int =
     online.load_state_dict(state["model"])
     disc.eval()
     online.eval()
-    clip, multitask = run.config.clip_x0, model_cfg.multitask
+    multitask = model_cfg.multitask
 
     def judge(split: str, t: int | None) -> float:
         dataset = data.dataset(split)
         x0, root = diffused_channels(run.normalizer, dataset.x, multitask)
-        contacts, style, content = dataset.contacts, dataset.styles, dataset.contents
-        if not multitask:  # a model without heads is judged on its diffused channels alone
-            root = contacts = None
-        if t is None:
-            return float(disc(x0.clamp(-clip, clip), root, contacts, style, content).mean())
+        style, content = dataset.styles, dataset.contents
+        clip = run.config.clip_x0
+        if t is None:  # the real clips, as D saw them
+            return float(disc(*discriminator_input(x0, root, dataset.contacts, clip, multitask), style, content).mean())
         t_batch = torch.full((len(x0),), t, dtype=torch.long)
         noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(seed))
         x_t = run.diffusion.q_sample(x0, t_batch, noise)
         out = online(x_t, t_batch, style, content)
         x0_hat = run.diffusion.convert(out[online.prediction], x_t, t_batch, online.prediction, "x0")
-        if not multitask:
-            return float(disc(x0_hat.clamp(-clip, clip), None, None, style, content).mean())
-        decoded = (run.normalizer.integrate_root(out["root"], out["root_velocity"], model_cfg.root_frame)
-                   if "root_velocity" in out else out["root"])
-        return float(disc(x0_hat.clamp(-clip, clip), decoded, hard_contacts(out["contacts"]), style, content).mean())
+        if multitask:
+            root = run.normalizer.head_root(out["root"], out.get("root_velocity"), model_cfg.root_frame)
+        contacts = hard_contacts(out["contacts"]) if multitask else None
+        return float(disc(*discriminator_input(x0_hat, root, contacts, clip, multitask), style, content).mean())
 
     return {"windows": f"training windows ({len(data.train)})", "heldout_windows": f"held-out windows ({len(data.heldout)})",
             "fake": "the one-step estimate x0_hat of each training window noised to level t, shown to D as in training",

@@ -223,6 +223,11 @@ class Normalizer:
         steps = root_steps(self.root_raw(root), frame)
         return steps / self._step_std(steps, frame)
 
+    def head_root(self, root: torch.Tensor, velocity: torch.Tensor | None, frame: str = "world") -> torch.Tensor:
+        """The normalised root ``[B, 4, T]`` a root head gives: its steps ``velocity`` integrated
+        (``integrate_root``) when it predicts them, else its per-frame output ``root`` as it is."""
+        return root if velocity is None else self.integrate_root(root, velocity, frame)
+
     def integrate_root(self, root: torch.Tensor, velocity: torch.Tensor, frame: str = "world") -> torch.Tensor:
         """A smooth normalised root ``[B, 4, T]``: the path of ``velocity`` (``[B, 4, T - 1]``
         steps in ``frame``, as ``root_velocity`` gives) placed where ``root [B, 4, T]`` says.

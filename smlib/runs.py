@@ -192,8 +192,8 @@ class Run:
             root = diffused_root
         elif root is None:
             raise SmlibError("a multi-task model's root comes from its root head: pass root=")
-        elif root_velocity is not None:
-            root = self.normalizer.integrate_root(root, root_velocity, self.config.model.root_frame)
+        else:
+            root = self.normalizer.head_root(root, root_velocity, self.config.model.root_frame)
         return self.normalizer.merge(rot, root, contacts)
 
     def decode(self, result: SampleResult, root: torch.Tensor | None = None) -> np.ndarray:

@@ -198,6 +198,15 @@ def hard_contacts(logits: torch.Tensor) -> torch.Tensor:
     return (logits > 0).to(soft.dtype) + soft - soft.detach()
 
 
+def discriminator_input(x0: torch.Tensor, root: torch.Tensor | None, contacts: torch.Tensor | None, clip: float,
+                        multitask: bool) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    """One side of what D judges (Eq. 11), real or generated in the same form (decision D8):
+    rotations clamped to ``+-clip``, the normalised root and 0/1 contacts (a generated clip's
+    through ``hard_contacts``); a model without heads is judged on its diffused channels alone."""
+    x0 = x0.clamp(-clip, clip)
+    return (x0, root, contacts) if multitask else (x0, None, None)
+
+
 def loss_terms(parts: _Parts, batch: dict[str, torch.Tensor], generator: torch.Generator
                ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     """The generator's loss terms (those ``cfg.active_terms()`` lists) and the discriminator's.
@@ -252,8 +261,7 @@ def loss_terms(parts: _Parts, batch: dict[str, torch.Tensor], generator: torch.G
             terms["acceleration"] = losses.acceleration_loss(physical, reference)
     decoded_root = None
     if multitask and ("foot_skate" in names or "adversarial" in names):
-        decoded_root = (parts.normalizer.integrate_root(out["root"], out["root_velocity"], core.cfg.root_frame)
-                        if "root_velocity" in out else out["root"])
+        decoded_root = parts.normalizer.head_root(out["root"], out.get("root_velocity"), core.cfg.root_frame)
     if "foot_skate" in names:  # the estimate's legs against the clip's contacts (decision D10)
         legs = parts.normalizer.joint_rotations(x0_hat, max(FOOT_JOINTS) + 1)  # [B, T, 11, 4]
         feet = foot_positions(legs, parts.normalizer.root_raw(decoded_root).transpose(1, 2))
@@ -264,12 +272,9 @@ def loss_terms(parts: _Parts, batch: dict[str, torch.Tensor], generator: torch.G
 
     # The discriminator judges (rotations, root, contacts) together (Eq. 11) under the clip's
     # true labels, real and generated in the same form (step 5 of the module docstring).
-    clip = cfg.clip_x0
-    if multitask:
-        fake = (x0_hat.clamp(-clip, clip), decoded_root, hard_contacts(out["contacts"]))
-        real = (x0.clamp(-clip, clip), root, contacts)
-    else:  # a model without heads is judged on its diffused channels alone
-        fake, real = (x0_hat.clamp(-clip, clip), None, None), (x0.clamp(-clip, clip), None, None)
+    fake = discriminator_input(x0_hat, decoded_root, hard_contacts(out["contacts"]) if multitask else None,
+                               cfg.clip_x0, multitask)
+    real = discriminator_input(x0, root, contacts, cfg.clip_x0, multitask)
     parts.disc_core.requires_grad_(False)  # the generator's term must not train D
     with _autocast(parts):
         d_fake = parts.disc_core(*fake, style, content)
