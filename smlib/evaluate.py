@@ -331,11 +331,13 @@ def evaluate_model(run: Run, data: PreparedData, classifiers: Classifiers | str 
     train_content, train_style = classifiers.features(train_unpadded.windows)
     gen_pred, real_pred = classifiers.predict(gen.raw), classifiers.predict(reference.windows)
 
-    gen_positions, real_positions = joint_positions(gen.raw), joint_positions(reference.windows)
+    everything = data.windows(split)  # the reference windows are these, or their unpadded ones
+    all_positions = joint_positions(everything.windows)
+    gen_positions = joint_positions(gen.raw)
+    real_positions = all_positions[~everything.padded] if windows == "unpadded" else all_positions
     gen_motion = _motion(gen.raw, gen_positions)
     real_motion = _motion(reference.windows, real_positions)
-    everything = data.windows(split)
-    all_motion = _motion(everything.windows, joint_positions(everything.windows))
+    all_motion = _motion(everything.windows, all_positions)
 
     bank = classifier_input(classifiers.normalizer, train.windows).flatten(1)
     nn_gen = nearest_distances(classifier_input(classifiers.normalizer, gen.raw).flatten(1), bank)
