@@ -178,15 +178,21 @@ def load_classifiers(path: str | Path, data: Any = None) -> Classifiers:
     except Exception as error:  # a truncated or foreign file: name it and say why
         why = f"{type(error).__name__}: {error}"
         raise CheckpointError(f"{path}: not a readable classifiers file ({why})") from None
-    if data is not None and data.data_hash and bundle.data_hash != data.data_hash:
-        raise CheckpointError(
-            f"{path}: classifiers were trained on data {bundle.data_hash[:12]}, the data given is "
-            f"{data.data_hash[:12]}; train new ones with train_classifiers(data)")
-    if data is not None and bundle.data_split and bundle.data_split != data.split_name:
-        raise CheckpointError(
-            f"{path}: classifiers were trained on the {bundle.data_split!r} split's training windows, the "
-            f"data given is split {data.split_name!r}; train new ones with train_classifiers(data)")
+    if data is not None:
+        check_classifiers(bundle, data, f"{path}: ")
     return bundle
+
+
+def check_classifiers(bundle: Classifiers, data: Any, where: str = "") -> None:
+    """CheckpointError unless ``bundle`` was trained on ``data`` (its hash) and its split's training windows."""
+    if data.data_hash and bundle.data_hash and bundle.data_hash != data.data_hash:
+        raise CheckpointError(
+            f"{where}classifiers were trained on data {bundle.data_hash[:12]}, the data given is "
+            f"{data.data_hash[:12]}; train new ones with train_classifiers(data)")
+    if bundle.data_split and bundle.data_split != data.split_name:
+        raise CheckpointError(
+            f"{where}classifiers were trained on the {bundle.data_split!r} split's training windows, the "
+            f"data given is split {data.split_name!r}; train new ones with train_classifiers(data)")
 
 
 def _fit(net: MotionClassifier, raw: torch.Tensor, labels: torch.Tensor, normalizer: Normalizer,
@@ -259,12 +265,14 @@ def resolve_classifiers(data: Any, classifiers: Classifiers | str | Path | None 
                         say: Callable[[str], None] = print) -> Classifiers:
     """The classifiers to judge models on ``data`` by, trained once per data split.
 
-    ``classifiers`` may be a ``Classifiers``, or a path: loaded if it exists, else trained and
-    saved there. With None: ``run_dir/classifiers.pt`` if present, else the cache file
+    ``classifiers`` may be a ``Classifiers`` (checked against ``data``), or a path: loaded if it
+    exists, else trained and saved there. With None: ``run_dir/classifiers.pt`` if present, else the cache file
     ``~/.cache/smlib/classifiers/<data hash>-<steps>-<seed>.pt``, trained on first use. Training
     is announced through ``say``.
     """
     if isinstance(classifiers, Classifiers):
+        if data is not None:
+            check_classifiers(classifiers, data)
         return classifiers
     steps = classifier_steps()
     if classifiers is not None:

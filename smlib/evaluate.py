@@ -311,9 +311,6 @@ def evaluate_model(run: Run, data: PreparedData, classifiers: Classifiers | str 
                         f"{windows} {split} and {len(data.train)} training windows")
     classifiers = resolve_classifiers(data, classifiers, getattr(run, "path", None) and Path(run.path).parent,
                                       seed=0, say=say)
-    if classifiers.data_hash and data.data_hash and classifiers.data_hash != data.data_hash:
-        raise CheckpointError(f"the classifiers were trained on data {classifiers.data_hash[:12]}, "
-                              f"not on the data given ({data.data_hash[:12]})")
     n = len(reference) if n_samples is None else int(n_samples)
     if n < 2:
         raise EvaluationError(f"n_samples={n}: FID needs at least 2 generated windows")
