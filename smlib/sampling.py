@@ -309,14 +309,15 @@ def cli_main(args: argparse.Namespace) -> int:
         if args.keep_start or args.keep_end:
             style = args.style if args.style != "all" else (STYLES[named_style] if named_style is not None else "neutral")
             (style_id,) = parse_labels(style, STYLES, "style")
-            features = editing.inbetween(run, args.clip, args.keep_start, args.keep_end, style_id, content_id,
+            features = editing.inbetween(run, source, args.keep_start, args.keep_end, style_id, content_id,
                                          n=args.n, sampling_steps=steps, resample=args.resample,
                                          guidance=args.guidance, seed=args.seed)
             style_ids = np.full(args.n, style_id, np.int64)
             names = [f"{stem}_inbetween_{STYLES[style_id]}_{i:02d}" for i in range(args.n)]
         else:
             style_ids = np.asarray(parse_labels(args.style, STYLES, "style"), np.int64)
-            features = editing.transfer(run, args.clip, style_ids, args.t0, method=args.method, content=content_id,
+            features = editing.transfer(run, source, style_ids, args.t0, method=args.method, content=content_id,
+                                        source_style=named_style, source_content=named_content,
                                         sampling_steps=steps, guidance=args.guidance, keep_root=not args.free_root,
                                         root_guidance=args.root_guidance, keep_contacts=args.keep_contacts,
                                         seed=args.seed)

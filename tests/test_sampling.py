@@ -10,6 +10,7 @@ from smlib import sampling
 from smlib.bvh import read_bvh
 from smlib.cli import main
 from smlib.diffusion import Diffusion
+from smlib.features import motion_to_features
 from smlib.errors import SmlibError
 from smlib.normalize import Normalizer
 from smlib.postprocess import remove_foot_skating
@@ -156,6 +157,12 @@ def test_cli_writes_samples_bvh_and_gif(run, bvh_dir, tmp_path, capsys):
     saved = np.load(tmp_path / "t" / "samples.npz")
     assert code == 0 and saved["features"].shape == (1, 82, 132) and saved["contents"].tolist() == [0]
     assert saved["names"].tolist() == ["neutral_01_000_to_proud"]
+    code = main(["sample", "--checkpoint", str(tmp_path / "run"), "--style", "old", "--out", str(tmp_path / "i"),
+                 "--transfer-from", str(bvh_dir / SOURCE), "--keep-start", "8", "--keep-end", "8", "--sampling-steps", "3"])
+    saved = np.load(tmp_path / "i" / "samples.npz")
+    source = motion_to_features(read_bvh(bvh_dir / SOURCE))
+    assert code == 0 and saved["names"].tolist() == ["neutral_01_000_inbetween_old_00"]
+    assert np.allclose(saved["features"][0, :8, :128], source[:8, :128], atol=1e-6)  # the kept frames are the clip's
 
 
 def test_cli_rejects_unknown_labels_with_the_valid_names(run, tmp_path, capsys):
