@@ -196,21 +196,16 @@ class Run:
             root = self.normalizer.head_root(root, root_velocity, self.config.model.root_frame)
         return self.normalizer.merge(rot, root, contacts)
 
-    def decode(self, result: SampleResult, root: torch.Tensor | None = None) -> np.ndarray:
+    def decode(self, result: SampleResult) -> np.ndarray:
         """Raw features ``[B, T, 132]`` (numpy float64) of a sampler's result.
 
-        The root comes from the heads (or the diffused channels), unless ``root [B, 4, T]``
-        (normalised) is given: then that trajectory is used as it is (style transfer that keeps
-        the source's path, trajectory following). Contacts are the contact head's logits > 0.
+        The root comes from the heads (or the diffused channels); an edit that keeps a given path
+        puts it in afterwards (``editing.with_root``). Contacts are the contact head's logits > 0.
         """
         heads = {key: value.double() if isinstance(value, torch.Tensor) else value
                  for key, value in result.heads.items()}
-        if root is not None:
-            rot, _ = from_diffused(result.x0.double(), self.multitask)
-            features = self.normalizer.merge(rot, root.double().to(rot.device), heads.get("contacts"))
-        else:
-            features = self.features(result.x0.double(), heads.get("root"), heads.get("contacts"),
-                                     heads.get("root_velocity"))
+        features = self.features(result.x0.double(), heads.get("root"), heads.get("contacts"),
+                                 heads.get("root_velocity"))
         return features.cpu().numpy()
 
 
