@@ -31,7 +31,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout without installing
 from smlib.classifiers import resolve_classifiers  # noqa: E402
 from smlib.data import load_dataset  # noqa: E402
-from smlib.editing import follow_path, generate_long, inbetween, root_of, transfer  # noqa: E402
+from smlib.editing import _turn_ground, follow_path, generate_long, inbetween, root_of, transfer  # noqa: E402
 from smlib.evaluate import clip_predictions, jsonable  # noqa: E402
 from smlib.features import foot_contacts  # noqa: E402
 from smlib.metrics import FPS, foot_skating, jitter, joint_positions, seam_peaks  # noqa: E402
@@ -55,17 +55,15 @@ def aligned_ground(features: np.ndarray, path: np.ndarray) -> np.ndarray:
     """The clip's ground path ``[T, 2]`` moved and turned to start where and as ``path`` [T, 3] does."""
     root = root_of(features)
     turn = path[0, 2] - root[0, 3]
-    g = root[:, [0, 2]] - root[:1, [0, 2]]
-    # the same turn as editing._continue_root: yaw = atan2(f_x, f_z)
-    x = g[:, 0] * np.cos(turn) + g[:, 1] * np.sin(turn)
-    z = -g[:, 0] * np.sin(turn) + g[:, 1] * np.cos(turn)
-    return np.stack([x, z], 1) + path[:1, :2]
+    ground = root[:, [0, 2]] - root[:1, [0, 2]]
+    return _turn_ground(ground[None], np.array([turn]))[0] + path[:1, :2]
 
 
 def measure_paths(run, data, indices, guidances, seed) -> list[dict]:
     rows = []
+    real = [skating(data.clips[i], False) for i in indices]  # the sources' own, the same at every scale
     for g in guidances:
-        raw, clean, real, err = [], [], [], []
+        raw, clean, err = [], [], []
         for i in indices:
             source = data.clips[i]
             path = root_of(source)[:, [0, 2, 3]]
@@ -75,7 +73,6 @@ def measure_paths(run, data, indices, guidances, seed) -> list[dict]:
             err.append(float(np.linalg.norm(aligned_ground(free, path) - path[:, :2], axis=-1).mean()))
             raw.append(skating(out, False))
             clean.append(skating(out, True))
-            real.append(skating(source, False))
         rows.append({"root_guidance": g, "n": len(indices), "root_head_error": float(np.mean(err)),
                      "skating": float(np.mean(raw)), "skating_cleaned": float(np.mean(clean)),
                      "skating_real": float(np.mean(real)),
@@ -137,8 +134,9 @@ def measure_inbetween(run, data, indices, keep, resamples, seed) -> list[dict]:
             joins.append(seam_peaks(joint_positions(out[None]), seams)[0])
             real_joins.append(seam_peaks(joint_positions(source[None]), seams)[0])
             gap = slice(keep - 1, T - keep)
-            speed_error.append(float(np.abs(ground_speed(out)[gap] - ground_speed(source)[gap]).mean()))
-            speed.append(float(ground_speed(source)[gap].mean()))
+            source_speed = ground_speed(source)[gap]
+            speed_error.append(float(np.abs(ground_speed(out)[gap] - source_speed).mean()))
+            speed.append(float(source_speed.mean()))
         rows.append({"resample": resample, "n": len(joins), "keep": keep,
                      "join_peak": float(np.mean(joins)), "join_peak_real": float(np.mean(real_joins)),
                      "join_peak_ratio": float(np.mean(joins) / np.mean(real_joins)),
