@@ -1,5 +1,6 @@
 """Every notebook follows the course convention and stays light; nbval executes them separately."""
 
+import functools
 import json
 import re
 from pathlib import Path
@@ -9,6 +10,8 @@ import pytest
 from smlib.course import BEGIN, convention_problems, results_text, student_notebook, unbacked_numbers
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("*.ipynb"))
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS_TEXT = functools.cache(lambda: results_text(ROOT))  # read once for all the notebooks and documents
 MACHINE_PATH = re.compile(r"/(work|tmp|root|home)/[A-Za-z]")
 
 
@@ -33,14 +36,14 @@ def test_notebook_convention_size_and_paths(path):
 def test_every_number_in_the_narration_is_backed_by_an_output_or_a_results_file(path):
     """Narration cannot drift: re-executing a notebook whose text quotes an old number fails here."""
     notebook = json.loads(path.read_text(encoding="utf-8"))
-    assert unbacked_numbers(notebook, results_text(path.parent.parent)) == []
+    assert unbacked_numbers(notebook, RESULTS_TEXT()) == []
 
 
 @pytest.mark.parametrize("document", ["README.md", "docs/results.md"])
 def test_every_measured_number_in_the_results_documents_is_in_a_results_file(document):
-    text = (NOTEBOOKS[0].parent.parent / document).read_text(encoding="utf-8")
+    text = (ROOT / document).read_text(encoding="utf-8")
     as_notebook = {"cells": [{"cell_type": "markdown", "metadata": {}, "source": text}]}
-    assert unbacked_numbers(as_notebook, results_text(NOTEBOOKS[0].parent.parent)) == []
+    assert unbacked_numbers(as_notebook, RESULTS_TEXT()) == []
 
 
 TAUGHT = re.compile(r"notebooks/(\d\d),\s+sections?\s+(\d+[a-z]?)(?:-(\d+))?")
