@@ -3,8 +3,8 @@
 - the x0 error: the RMS error of the one-step clean estimate ``x0_hat`` of the real unpadded
   held-out windows noised to level t, next to the input's own noise ``sqrt(1 - alpha_bar_t)``
   (``smlib.evaluate.denoising_error``). ``--label`` names the entry written into ``--out``;
-  the other entries of an existing file are kept (the committed file's first-landing entry was
-  measured by the first landing's code, whose checkpoint format this smlib no longer reads).
+  the other entries of an existing file are kept (the committed file's "x0 + filter skip (0.1.0)"
+  entry was measured by 0.1.0's code, whose checkpoint format 0.2.0 and later do not read).
 - ``--discriminator``: with a FULL run folder (the training checkpoint, which keeps D), D's mean
   score on the real training windows, on the real held-out windows, and on the one-step
   estimates of the training windows noised to each level, made by the online (not the EMA)
@@ -12,7 +12,7 @@
   root, contacts as 0/1, the clips' labels). Unlike training, the denoiser gets every label (no
   label dropout) and one noise per window.
 
-    python benchmarks/bench_denoiser.py --label "EDM + filter skip (this landing)" \\
+    python benchmarks/bench_denoiser.py --label "EDM + filter skip (0.2.0)" \\
         --out results/denoising_error.json
     python benchmarks/bench_denoiser.py --checkpoint runs/cpu --discriminator \\
         --out results/discriminator_by_noise.json

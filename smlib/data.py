@@ -13,7 +13,7 @@ Pipeline (reference pipeline sections 1-4; each step lives in its own module):
 ``prepare`` runs steps 1-4 once and stores the result in a ``.npz`` (``PreparedData``);
 ``load_dataset`` caches it by a hash of the input files.
 
-The names that lived here before the split into modules are still importable from here.
+Names owned by the modules above are also importable from here.
 """
 
 from __future__ import annotations

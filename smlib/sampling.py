@@ -31,7 +31,7 @@ from smlib.config import budget
 from smlib.diffusion import DEFAULT_CLIP_X0, SAMPLERS, ClassifierFreeGuidance, SampleResult
 from smlib.errors import DataError, SmlibError
 from smlib.files import atomic_write
-from smlib.editing import METHODS, check_length, load_clip, transfer  # noqa: F401  (transfer lived here)
+from smlib.editing import METHODS, check_length, load_clip, transfer  # noqa: F401  (transfer re-exported)
 from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run, load_run, pretrained_checkpoint
 from smlib.xia import CONTENTS, STYLES, Labels, grid_labels, parse_clip_name, parse_labels  # noqa: F401
@@ -93,7 +93,7 @@ def generate(
     """``n`` clips per (style, content) pair as raw features ``[N, T, 132]``, one batched sampler call.
 
     Args:
-        run: a loaded run (``load_generator`` / ``smlib.train.load_run``).
+        run: a loaded run (``smlib.runs.load_run``).
         styles, contents: names, ids, comma lists or ``"all"``; ``grid_labels`` gives the order.
         sampler: ``"ddim"`` (``sampling_steps`` network calls, deterministic) or ``"ddpm"`` (every step).
         guidance, content_guidance: classifier-free guidance scales for the style / content label.

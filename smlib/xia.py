@@ -47,7 +47,7 @@ MOTION_NAMES = {
 }
 #: File index (1..28) -> content class name, e.g. ``CONTENT_OF_INDEX[13] == "run"``.
 CONTENT_OF_INDEX = {index: name.split("_")[0] for index, name in MOTION_NAMES.items()}
-CONTENT_FULL_NAMES = MOTION_NAMES  # the name used before the split into modules
+CONTENT_FULL_NAMES = MOTION_NAMES  # an alias
 
 #: Labels as callers give them: a name, an id, ``"all"``, ``"a,b"`` or a list of those.
 Labels = str | int | Sequence[str | int]
