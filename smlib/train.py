@@ -38,7 +38,6 @@ import io
 import json
 import math
 import os
-import random
 import time
 import warnings
 from dataclasses import dataclass
@@ -292,25 +291,6 @@ def loss_terms(parts: _Parts, batch: dict[str, torch.Tensor], generator: torch.G
 # ----------------------------------------------------------------------------- checkpoints
 
 
-def _rng_states() -> dict[str, Any]:
-    """The global RNG states, saved with each checkpoint for the record."""
-    kind, keys, pos, has_gauss, gauss = np.random.get_state()
-    states = {"torch": torch.get_rng_state(), "python": random.getstate(),
-              "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": pos,
-                        "has_gauss": has_gauss, "gauss": gauss}}
-    if torch.cuda.is_available():
-        states["cuda"] = torch.cuda.get_rng_state_all()
-    return states
-
-
-def _set_torch_rng_states(states: dict[str, Any]) -> None:
-    """Restore torch's states (the loop runs inside ``fork_rng``, so the caller's are kept).
-    numpy's and python's are not touched: the trainer draws nothing from them."""
-    torch.set_rng_state(states["torch"])
-    if "cuda" in states and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(states["cuda"])
-
-
 # ----------------------------------------------------------------------------- history
 
 
@@ -482,7 +462,7 @@ def _adam(parameters, lr: float, cfg: TrainConfig) -> torch.optim.Adam:
 
 
 def _build(cfg: TrainConfig, normalizer: Normalizer, device: torch.device, world: int,
-           ckpt: dict[str, Any] | None, rank: int) -> tuple[_Parts, int]:
+           ckpt: dict[str, Any] | None) -> tuple[_Parts, int]:
     """Networks, optimisers and EMA, restored from ``ckpt`` if given; returns the start step."""
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank (inside fork_rng)
     diffusion = Diffusion(cfg.schedule, cfg.num_timesteps)
@@ -500,9 +480,7 @@ def _build(cfg: TrainConfig, normalizer: Normalizer, device: torch.device, world
         if use_disc:
             disc_core.load_state_dict(ckpt["disc"])
             disc_opt.load_state_dict(ckpt["disc_opt"])
-        states = ckpt["rng"]  # one entry per rank of the run that wrote it
-        _set_torch_rng_states(states[rank] if rank < len(states) else states[0])
-        start = ckpt["step"]
+        start = ckpt["step"]  # no RNG state to restore: every step reseeds its draws from (seed, rank, step)
 
     model, disc = core, disc_core
     if world > 1:
@@ -534,13 +512,12 @@ def _update(parts: _Parts, total: torch.Tensor, d_loss: torch.Tensor | None, ste
 
 def _checkpoint_state(parts: _Parts, step: int, data: PreparedData, batches: EpochBatches,
                       world: int) -> dict[str, Any]:
-    """The checkpoint dict (docs/design.md); under DDP it gathers every rank's RNG states and
-    parameter digest (so it must be called on all ranks)."""
-    states, digests = [_rng_states()], [parameter_digest(parts.core)]
+    """The checkpoint dict (docs/design.md); under DDP it gathers every rank's parameter digest
+    (so it must be called on all ranks)."""
+    digests = [parameter_digest(parts.core)]
     if world > 1:
-        gathered = [None] * world
-        dist.all_gather_object(gathered, (states[0], digests[0]))
-        states, digests = [g[0] for g in gathered], [g[1] for g in gathered]
+        digests = [None] * world
+        dist.all_gather_object(digests, parameter_digest(parts.core))
         if len(set(digests)) > 1:
             warnings.warn(f"step {step}: DDP ranks hold different parameters: {digests}")
     epoch, batch = batches.position(step)
@@ -550,7 +527,7 @@ def _checkpoint_state(parts: _Parts, step: int, data: PreparedData, batches: Epo
         "ema": parts.ema.model.state_dict(),
         "disc": parts.disc_core.state_dict() if has_disc else None,
         "opt": parts.opt.state_dict(), "disc_opt": parts.disc_opt.state_dict() if has_disc else None,
-        "rng": states, "data_position": {"seed": parts.cfg.seed, "epoch": epoch, "batch": batch,
+        "data_position": {"seed": parts.cfg.seed, "epoch": epoch, "batch": batch,
                                          "world_size": world},
         "config": parts.cfg.to_dict(), "normalizer": to_storable(data.normalizer.to_dict()),
         "data_hash": data.data_hash, "data_split": data.split_name, "quaternion_signs": data.quaternion_signs,
@@ -561,7 +538,7 @@ def _checkpoint_state(parts: _Parts, step: int, data: PreparedData, batches: Epo
 def _run(cfg: TrainConfig, data: PreparedData, tensors: dict[str, torch.Tensor],
          batches: EpochBatches, out_dir: Path, ckpt: dict[str, Any] | None, rank: int, world: int,
          device: torch.device, progress: bool) -> dict[str, list[float]]:
-    parts, start = _build(cfg, data.normalizer, device, world, ckpt, rank)
+    parts, start = _build(cfg, data.normalizer, device, world, ckpt)
     tensors = {k: v.to(device) for k, v in tensors.items()}
     disc_columns = ["disc", "d_real", "d_fake"] if parts.disc is not None else []
     columns = [*cfg.active_terms(), "total", *disc_columns]

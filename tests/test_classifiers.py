@@ -41,6 +41,25 @@ def test_classifier_training_is_seeded_and_leaves_the_global_rng_alone(xia: Prep
     assert all(torch.equal(p, q) for p, q in zip(a.style.state_dict().values(), b.style.state_dict().values()))
 
 
+def test_the_classifiers_are_fitted_on_the_training_windows_alone(xia: PreparedData):
+    """Other validation and held-out windows (and labels) leave the fitted weights bit for bit as
+    they were: the judge of every model never saw the windows it is judged on."""
+    from smlib.windows import WindowSet
+
+    def other(windows: WindowSet, shift: int) -> WindowSet:  # the same count, other windows and labels
+        order = np.roll(np.arange(len(windows)), shift)
+        return WindowSet(windows.windows[order][:, ::-1] * 1.5, (windows.styles + 1) % 8, (windows.contents + 1) % 5,
+                         windows.clips, windows.padded)
+
+    base = dataclasses.replace(xia, validation=xia.heldout.subset(np.arange(12)))
+    changed = dataclasses.replace(base, heldout=other(base.heldout, 7), validation=other(base.validation, 3))
+    a, b = E.train_classifiers(base, steps=3, seed=0), E.train_classifiers(changed, steps=3, seed=0)
+    for name in ("content", "style"):
+        for (key, p), q in zip(getattr(a, name).state_dict().items(), getattr(b, name).state_dict().values()):
+            assert torch.equal(p, q), (name, key)
+    assert a.report["heldout_style_accuracy"] != b.report["heldout_style_accuracy"]  # the change is seen
+
+
 def test_classifiers_file_round_trip_and_errors(classifiers: E.Classifiers, xia: PreparedData, tmp_path: Path):
     path = classifiers.save(tmp_path / "classifiers.pt")
     loaded = E.load_classifiers(path, xia)

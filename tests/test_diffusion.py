@@ -173,6 +173,19 @@ def test_one_ddpm_step_is_eq3(diffusion):
         assert len(model.calls) == 1000 and result.timesteps == list(range(999, -1, -1))
 
 
+@pytest.mark.parametrize("variance", ["beta", "posterior"])
+def test_the_ddpm_step_at_t0_returns_the_clean_estimate_even_when_given_noise(diffusion, variance):
+    """Notebooks call ``ddpm_step`` directly, noise and all: at t = 0 Eq. 3 adds none (the sampler
+    loop passes no noise there, so only a direct call can show it)."""
+    g = seeded(12)
+    x_t, x0_hat, z = (torch.randn(3, 5, generator=g, dtype=F64) for _ in range(3))
+    assert torch.equal(diffusion.ddpm_step(x_t, 0, x0_hat, noise=z, variance=variance), x0_hat)
+    assert torch.equal(diffusion.ddpm_step(x_t, 0, x0_hat, variance=variance), x0_hat)
+    # at t = 1 the same call does add sigma_1 z: the noise argument is not ignored
+    assert not torch.allclose(diffusion.ddpm_step(x_t, 1, x0_hat, noise=z, variance=variance),
+                              diffusion.ddpm_step(x_t, 1, x0_hat, variance=variance))
+
+
 @pytest.mark.parametrize("eta", [0.0, 1.0])
 def test_one_ddim_step_is_song_et_al(diffusion, eta):
     g = seeded(11)

@@ -59,6 +59,16 @@ def test_evaluate_model_end_to_end(tiny_run: Path, xia: PreparedData, classifier
     features = np.load(dump)
     assert features["generated"].shape == (40, 256) and features["real"].shape == (len(xia.heldout), 256)
     assert E.fid(features["real"], features["generated"]) == pytest.approx(metrics["fid"], rel=1e-12)
+    # the real floors draw TRAINING windows (at the generated count, or label-matched) against the held-out ones
+    from smlib.metrics import matched_real_floor, real_floor
+
+    train_features = dict(zip(("", "style_"), classifiers.features(xia.train.windows)))
+    labels = ((xia.train.styles, xia.train.contents), (xia.heldout.styles, xia.heldout.contents))
+    for prefix, real in (("", features["real"]), ("style_", features["real_style"])):
+        floor, _ = real_floor(train_features[prefix], real, 40, seed=1)
+        matched, _ = matched_real_floor(train_features[prefix], real, *labels, seed=1)
+        assert metrics[f"{prefix}fid_real_floor"] == pytest.approx(floor, rel=1e-9), prefix
+        assert metrics[f"{prefix}fid_real_floor_matched"] == pytest.approx(matched, rel=1e-9), prefix
     again = E.evaluate_model(run, xia, classifiers, n_samples=40, sampling_steps=4, seed=1, n_boot=20, windows="all")
     assert again["fid"] == metrics["fid"]  # seeded
 

@@ -213,6 +213,23 @@ def test_accuracy_counts_matches_and_is_nan_without_labels():
     assert np.isnan(E.accuracy(np.array([]), np.array([])))
 
 
+def test_bootstrap_with_groups_resamples_whole_clips():
+    """Ten identical windows per clip carry no more information than one: with clip groups the
+    interval is the one of the clips themselves, several times wider than a window bootstrap's."""
+    rng = np.random.default_rng(5)
+    clips_a, clips_b = rng.normal(size=(8, 3)), rng.normal(0.7, 1.0, size=(8, 3))
+    ids = np.arange(8)
+    windows_a, windows_b, groups = np.repeat(clips_a, 10, 0), np.repeat(clips_b, 10, 0), np.repeat(ids, 10)
+    mean_gap = lambda x, y: float(np.linalg.norm(x.mean(0) - y.mean(0)))  # noqa: E731
+    by_clip = E.bootstrap_ci(mean_gap, windows_a, windows_b, n_boot=200, seed=0, groups_a=groups, groups_b=groups)
+    one_per_clip = E.bootstrap_ci(mean_gap, clips_a, clips_b, n_boot=200, seed=0, groups_a=ids, groups_b=ids)
+    assert by_clip == pytest.approx(one_per_clip, rel=1e-9)
+    by_window = E.bootstrap_ci(mean_gap, windows_a, windows_b, n_boot=200, seed=0)
+    assert np.diff(by_clip)[0] > 2 * np.diff(by_window)[0]
+    rows = E.resample_rows(np.random.default_rng(0), 80, groups)  # one replicate: every drawn clip whole
+    assert len(rows) == 80 and all(np.isin(np.flatnonzero(groups == g), rows).all() for g in groups[rows])
+
+
 def test_bootstrap_leaves_out_replicates_that_are_not_finite():
     """A ratio whose resampled denominator is 0 gives inf; the interval comes from the other draws."""
     a = np.arange(8.0)[:, None]

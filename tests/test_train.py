@@ -76,9 +76,14 @@ def test_losses_finite_and_decreasing_on_a_fixed_batch(small, tmp_path):
 
 
 def test_resume_equals_uninterrupted_run_bit_for_bit(small, tmp_path):
-    cfg = tiny_config(max_steps=6, checkpoint_every=3, timestep_sampling="antithetic")
+    """With dropout on (it draws from torch's global RNG) and the caller's RNG elsewhere when it
+    resumes: checkpoints hold no RNG state, every draw of a step is seeded from (seed, rank, step)."""
+    cfg = tiny_config(max_steps=6, checkpoint_every=3, timestep_sampling="antithetic",
+                      model=dataclasses.replace(TINY, dropout=0.3))
     T.train(cfg, small, tmp_path / "straight", progress=False)
     T.train(dataclasses.replace(cfg, max_steps=3), small, tmp_path / "resumed", progress=False)
+    torch.manual_seed(12345)
+    torch.rand(1000)  # a caller that drew something else in between
     T.train(cfg, small, tmp_path / "resumed", resume=True, progress=False)
     a = T.load_checkpoint(tmp_path / "straight")
     b = T.load_checkpoint(tmp_path / "resumed")
@@ -275,7 +280,7 @@ class RecordingDisc(torch.nn.Module):
 def build_parts(small, **changes):
     cfg = tiny_config(**changes)
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, n_channels=len(small.normalizer.active)))
-    parts, _ = T._build(cfg, small.normalizer, torch.device("cpu"), 1, None, 0)
+    parts, _ = T._build(cfg, small.normalizer, torch.device("cpu"), 1, None)
     tensors = T._training_tensors(small)
     return parts, {k: v[:8] for k, v in tensors.items()}
 
