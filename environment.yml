@@ -18,6 +18,7 @@ dependencies:
   - imageio-ffmpeg>=0.4.9
   - pytest>=7.4
   - hypothesis>=6.80
+  - setuptools>=64  # the wheel test builds the wheel offline
   - tomli>=2  # only imported on Python 3.10 (tomllib is in the standard library from 3.11)
   - jupyterlab>=4.0
   - nbval>=0.11

@@ -1,4 +1,5 @@
 import json
+import os
 import subprocess
 import sys
 
@@ -176,13 +177,16 @@ def test_nbgrader_metadata_marks_solutions_checks_and_answers():
 @pytest.mark.slow
 def test_nbgrader_generates_the_assignment_and_autogrades_it(tmp_path):
     """nbgrader itself: the teachers' notebook scores full marks on its check, the released copy none."""
-    nbgrader = shutil.which("nbgrader") or pytest.skip("nbgrader is not installed (pip install '.[notebooks]')")
+    pytest.importorskip("nbgrader", reason="nbgrader is not installed (pip install '.[notebooks]')")
+    nbgrader = [sys.executable, "-m", "nbgrader"]  # this environment's, activated or not
+    path = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])  # its alembic
     course = tmp_path / "course"
     (course / "source" / "ps1").mkdir(parents=True)
     (course / "source" / "ps1" / "demo.ipynb").write_text(json.dumps(nbgrader_metadata(_graded_demo(), "demo")))
     (course / "nbgrader_config.py").write_text("c = get_config()\nc.CourseDirectory.root = '.'\n"
                                                "c.CourseDirectory.course_id = 'smlib'\n")
-    run = lambda *args: subprocess.run([nbgrader, *args], cwd=course, capture_output=True, text=True, timeout=300)
+    run = lambda *args: subprocess.run([*nbgrader, *args], cwd=course, env=dict(os.environ, PATH=path),
+                                       capture_output=True, text=True, timeout=300)
     done = run("generate_assignment", "ps1", "--force")
     assert done.returncode == 0, done.stderr[-2000:]
     released = json.loads((course / "release" / "ps1" / "demo.ipynb").read_text())

@@ -137,6 +137,16 @@ def test_evaluate_transfer_keeps_the_root_and_scores_every_clip_and_style(tiny_r
     assert "the real source clips" in E.format_transfer(cleaned)
 
 
+#: How far a fresh evaluate of the packaged model may lie from the committed numbers. Measured
+#: (0.2.0's model; 2-core x86-64 Xeon): 0 between 4 runs in one process at 1 and 2 torch threads,
+#: bit for bit; against the committed file, written on another machine, at most 1.1e-7 relative
+#: for the values (style FID) and 1.8e-6 for the interval ends (style FID's upper end; KID's,
+#: near 0: 1.35e-6 relative, 3.5e-8 absolute), as a second 2-core x86 machine found for KID. The
+#: tolerance is about 50x the largest of these, for CPUs further away (other SIMD, other OS);
+#: a change of the model, the sampler or the protocol moves these numbers by 1e-3 or more.
+HEADLINE_REL, HEADLINE_ABS = 1e-4, 1e-6
+
+
 def test_the_committed_headline_numbers_are_what_the_pretrained_model_gives(xia: PreparedData):
     """results/pretrained_cpu_metrics.json is reproduced by evaluating the packaged model afresh."""
     committed = json.loads((Path(__file__).resolve().parent.parent / "results" / "pretrained_cpu_metrics.json")
@@ -146,11 +156,11 @@ def test_the_committed_headline_numbers_are_what_the_pretrained_model_gives(xia:
                                final_timestep=committed["final_timestep"], n_boot=200, say=lambda *a: None)
     assert metrics["n_generated"] == committed["n_generated"] and metrics["data_hash"] == committed["data_hash"]
     for key in ("fid", "style_fid", "jitter", "foot_skating", "nn_train_ratio", "quat_norm_abs_error", "root_speed"):
-        assert metrics[key] == pytest.approx(committed[key], rel=1e-3), key
-    for key in ("content_accuracy", "style_accuracy"):
+        assert metrics[key] == pytest.approx(committed[key], rel=HEADLINE_REL), key
+    for key in ("content_accuracy", "style_accuracy"):  # counts of 54 windows: one window is 0.0185
         assert metrics[key] == pytest.approx(committed[key], abs=0.02), key
     for key in [k for k in committed if k.endswith("_ci95")]:  # the committed run used 200 replicates
-        assert metrics[key] == pytest.approx(committed[key], rel=1e-6, abs=1e-9), key
+        assert metrics[key] == pytest.approx(committed[key], rel=HEADLINE_REL, abs=HEADLINE_ABS), key
 
 
 def test_ratio_intervals_are_exact_where_every_replicate_has_the_same_ratio():

@@ -52,7 +52,7 @@ def test_same_dependencies_in_pyproject_and_environment():
 def test_dev_is_test_plus_notebooks_and_each_stands_alone():
     test, notebooks = _extra("test"), _extra("notebooks")
     assert sorted(_extra("dev")) == sorted(test + notebooks)
-    assert {"pytest", "hypothesis", "bvhio", "tomli"} <= {_split(r)[0] for r in test}
+    assert {"pytest", "hypothesis", "bvhio", "setuptools", "tomli"} <= {_split(r)[0] for r in test}
     assert {_split(r)[0] for r in notebooks} == {"jupyterlab", "nbval", "ipykernel", "ipywidgets", "nbformat", "nbconvert", "nbgrader"}
     tomli = next(r for r in test if r.startswith("tomli"))
     assert tomli.replace(" ", "").endswith(";python_version<'3.11'")  # only where tomllib is missing
@@ -78,18 +78,31 @@ def test_conda_environment_asks_for_the_cpu_build_of_pytorch():
     assert not re.search(r"^\s*-\s+(torch|pytorch|pytorch-gpu|pytorch-cuda|cudatoolkit)\b(?!-cpu)", text, re.M)
 
 
-def test_ci_installs_pinned_torch_first_and_runs_the_readme_command():
+def test_ci_installs_pinned_torch_first_and_runs_the_readme_command_in_a_fresh_venv():
     ci = (ROOT / ".ci" / "run").read_text()
     readme = (ROOT / "README.md").read_text()
-    assert ci.index("torch==2.13.0") < ci.index('-e ".[dev]"')
-    assert "python -m pytest" in readme and "python -m pytest" in ci
+    assert ci.index("-m venv") < ci.index("/bin/activate") < ci.index("torch==2.13.0") < ci.index('-e ".[dev]"')
+    assert "python -m pytest" in readme and ci.index('-e ".[dev]"') < ci.index("python -m pytest")
+
+
+def _paths_it_lacks(python: Path) -> list[str]:
+    """The running interpreter's import folders (its site-packages, whatever the environment: a
+    venv, conda, the system Python, the user site) that ``python`` does not have, the checkout left out."""
+    import subprocess
+
+    theirs = subprocess.run([str(python), "-c", "import sys; print('\\n'.join(sys.path))"], capture_output=True,
+                            text=True, timeout=60, check=True).stdout.splitlines()
+    return [p for p in sys.path if p and p not in theirs and Path(p).is_dir()
+            and Path(p).resolve() not in (ROOT, ROOT / "tests")]
 
 
 def test_a_built_wheel_installs_and_samples_from_an_empty_folder(tmp_path):
     """The wheel carries the pretrained model: `smlib sample` works with no checkout and no network.
 
-    The fresh virtual environment sees the packages already installed (torch, numpy, ...) through
-    --system-site-packages; only the wheel itself is installed into it, from the file.
+    The fresh virtual environment sees the packages of the environment that runs the tests
+    (torch, numpy, ...) through a .pth file listing its import folders; only the wheel itself is
+    installed into it, from the file, by the running pip. (``--system-site-packages`` would show
+    it the base interpreter's packages only, not those of a venv that runs the tests.)
     """
     import os
     import subprocess
@@ -101,10 +114,13 @@ def test_a_built_wheel_installs_and_samples_from_an_empty_folder(tmp_path):
     assert build.returncode == 0, build.stderr[-2000:]
     (wheel,) = wheels.glob("smlib-*.whl")
     env_dir = tmp_path / "venv"
-    venv.EnvBuilder(system_site_packages=True, with_pip=True).create(env_dir)
+    venv.EnvBuilder(system_site_packages=False, with_pip=False).create(env_dir)
     python = env_dir / "bin" / "python"
-    install = subprocess.run([str(python), "-m", "pip", "install", "--no-deps", "--no-index", str(wheel), "-q"],
-                             capture_output=True, text=True, timeout=300)
+    site_packages = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                                   capture_output=True, text=True, timeout=60, check=True).stdout.strip()
+    (Path(site_packages) / "running_environment.pth").write_text("\n".join(_paths_it_lacks(python)) + "\n")
+    install = subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps",
+                              "--no-index", str(wheel), "-q"], capture_output=True, text=True, timeout=300)
     assert install.returncode == 0, install.stderr[-2000:]
     empty = tmp_path / "empty"
     empty.mkdir()
