@@ -376,3 +376,21 @@ def test_describe_is_one_line_saying_what_was_done(tmp_path: Path, motions) -> N
     assert "\n" not in line and line.startswith(str(tmp_path / "walk.bvh"))
     for words in ("LFingers as LeftHandIndex1", "rest-pose first frame dropped", "1 frame in 4 kept", "root path x"):
         assert words in line
+
+
+def test_the_builder_writes_a_labelled_set_the_reader_takes(bvh_dir: Path, tmp_path: Path) -> None:
+    """Three takes of a walk: the last is held out and gives the five variants and a 20-s clip."""
+    from smlib.xia import read_labels
+
+    src = tmp_path / "xia"
+    src.mkdir()
+    for take in range(3):
+        (src / f"neutral_01_00{take}.bvh").write_bytes((bvh_dir / f"neutral_01_00{take}.bvh").read_bytes())
+    manifest = foreign.build(src, tmp_path / "foreign", seed=0, say=lambda *a: None)
+    labels = read_labels(tmp_path / "foreign")
+    assert sorted(labels) == sorted([f"neutral_01_002__{v}.bvh" for v in foreign.VARIANTS] + ["long_walk.bvh"])
+    assert set(labels.values()) == {("neutral", "walk")}
+    assert {m["variant"] for m in manifest} == {*foreign.VARIANTS, "long"}
+    for name in labels:
+        clip = read_clip(tmp_path / "foreign" / name, min_frames=32)
+        assert clip.n_frames == (600 if name.startswith("long") else pytest.approx(79, abs=1)), name
