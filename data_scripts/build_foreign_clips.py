@@ -27,7 +27,6 @@ them (``tests/test_clips.py``).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
