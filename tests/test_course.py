@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from smlib.course import (BEGIN, END, convention_problems, strip_solution, student_notebook, unbacked_numbers,
+from course.notebooks import (BEGIN, END, convention_problems, strip_solution, student_notebook, unbacked_numbers,
                           write_student_copies)
 
 
@@ -75,7 +75,7 @@ def _course_notebook():
     notebook["cells"] += [
         _cell("markdown", "Exercise: the times table of `n`.", ["exercise"]),
         _cell("code", long_solution, ["solution"]),
-        _cell("code", "from smlib import exercises\nassert exercises.check_q_sample is not None and table(2)[3] == 6", ["check"]),
+        _cell("code", "from course import checks\nassert checks.check_q_sample is not None and table(2)[3] == 6", ["check"]),
         _cell("markdown", "Why does doubling commute with addition?", ["question"]),
         _cell("markdown", "*Write your answer here.*", ["answer"]),
     ]
@@ -117,7 +117,7 @@ def test_cli_names_the_notebook_with_unbalanced_markers(tmp_path):
     notebook = _notebook()
     notebook["cells"][2]["source"] = f"{BEGIN}\nreturn 2 * x\n"
     (tmp_path / "01_demo.ipynb").write_text(json.dumps(notebook))
-    result = subprocess.run([sys.executable, "-m", "smlib.course", "student", str(tmp_path), str(tmp_path / "out")],
+    result = subprocess.run([sys.executable, "-m", "course", "student", str(tmp_path), str(tmp_path / "out")],
                             capture_output=True, text=True)
     assert result.returncode == 1 and "Traceback" not in result.stderr
     assert result.stderr.strip().splitlines() == [f"error: {tmp_path / '01_demo.ipynb'}: '{BEGIN}' without '{END}'"]
@@ -128,7 +128,7 @@ def test_cli_writes_student_copies(tmp_path):
     src.mkdir()
     (src / "01_demo.ipynb").write_text(json.dumps(_notebook()))
     out = tmp_path / "student"
-    result = subprocess.run([sys.executable, "-m", "smlib.course", "student", str(src), str(out)], capture_output=True, text=True)
+    result = subprocess.run([sys.executable, "-m", "course", "student", str(src), str(out)], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     copy = json.loads((out / "01_demo.ipynb").read_text())
     assert BEGIN not in copy["cells"][2]["source"] and "NotImplementedError" in copy["cells"][2]["source"]
@@ -144,7 +144,7 @@ def test_cli_writes_student_copies(tmp_path):
 import shutil
 from pathlib import Path
 
-from smlib.course import ANSWER_PLACEHOLDER, nbgrader_metadata, points_table
+from course.notebooks import ANSWER_PLACEHOLDER, nbgrader_metadata, points_table
 
 ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))

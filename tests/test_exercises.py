@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from exercise_answers import EXERCISES
-from smlib import exercises
+from course.wrong_answers import EXERCISES
+from course import checks as exercises
 
 
 def test_every_check_of_smlib_exercises_has_registered_answers():

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from smlib.course import BEGIN, convention_problems, results_text, student_notebook, unbacked_numbers
+from course.notebooks import BEGIN, convention_problems, results_text, student_notebook, unbacked_numbers
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("*.ipynb"))
 ROOT = Path(__file__).resolve().parent.parent
@@ -68,7 +68,7 @@ def _taught_references():
 
     package = Path(__file__).resolve().parent.parent / "smlib"
     for module in sorted(package.glob("*.py")):
-        if module.name == "exercises.py":
+        if module.name == "checks.py":
             continue
         tree = ast.parse(module.read_text(encoding="utf-8"))
         nodes = [(module.stem, tree)] + [(node.name, node) for node in ast.walk(tree)

@@ -5,7 +5,7 @@ convention (docs/teaching.md):
 
 - a markdown cell tagged ``exercise`` states a task; the code cell after it, tagged
   ``solution``, holds the answer between ``### BEGIN SOLUTION`` and ``### END SOLUTION``; the
-  cell after that, tagged ``check``, calls a self-check from ``smlib.exercises`` (which switches
+  cell after that, tagged ``check``, calls a self-check from ``course.checks`` (which switches
   the library's own version off while the answer runs). A tag ``points-N`` on the check cell
   gives its points (default 1). Later cells use the library's version, so a student who is
   stuck can still run the rest;
@@ -13,20 +13,18 @@ convention (docs/teaching.md):
   if ..."); the markdown cell after it, tagged ``answer``, holds the teachers' answer
   (``points-N`` on it: graded by hand).
 
-``python -m smlib.course student notebooks/ OUT/`` writes copies in which every solution block
+``python -m course student notebooks/ OUT/`` writes copies in which every solution block
 is replaced by ``raise NotImplementedError(...)`` and every answer by a placeholder.
-``python -m smlib.course mark notebooks/`` writes the nbgrader metadata (solution / grade /
+``python -m course mark notebooks/`` writes the nbgrader metadata (solution / grade /
 locked, grade ids, points) into the notebooks, so that nbgrader's ``generate_assignment`` and
-``autograde`` work on them as they are. ``python -m smlib.course check notebooks/`` lists the
-notebooks that break the convention; ``python -m smlib.course points notebooks/`` the points.
+``autograde`` work on them as they are. ``python -m course check notebooks/`` lists the
+notebooks that break the convention; ``python -m course points notebooks/`` the points.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import re
-import sys
 from pathlib import Path
 
 from smlib.errors import SmlibError
@@ -161,8 +159,8 @@ def convention_problems(notebook: dict) -> list[str]:
             problems.append(f"solution cell {i} is not followed by a cell tagged 'check'")
     if solutions and max(solution_lines(_source(cells[i])) for i in solutions) < SUBSTANTIAL_LINES:
         problems.append(f"no exercise asks for {SUBSTANTIAL_LINES} or more lines of code")
-    if not any("check" in t and "exercises.check_" in _source(c) for c, t in zip(cells, kinds)):
-        problems.append("no cell tagged 'check' calling smlib.exercises")
+    if not any("check" in t and "checks.check_" in _source(c) for c, t in zip(cells, kinds)):
+        problems.append("no cell tagged 'check' calling course.checks")
     questions = [i for i, t in enumerate(kinds) if "question" in t]
     if not questions:
         problems.append("no open question (a markdown cell tagged 'question')")
@@ -305,52 +303,3 @@ def points_table(src: Path) -> dict[str, dict[str, float]]:
             "by_hand": sum(points(c) for c in cells if "answer" in _tags(c)),
         }
     return table
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m smlib.course", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    student = sub.add_parser("student", help="write student copies with solutions and answers removed")
-    student.add_argument("src", type=Path, help="a notebook or a folder of notebooks")
-    student.add_argument("out", type=Path, help="folder for the student copies")
-    for name, text in (("check", "list notebooks that break the course convention"),
-                       ("numbers", "list numbers in the text that no output or results file backs"),
-                       ("mark", "write nbgrader metadata into the notebooks"),
-                       ("points", "print the exercises and points of each notebook")):
-        sub.add_parser(name, help=text).add_argument("src", type=Path)
-    args = parser.parse_args(argv)
-    if args.command == "student":
-        for path in write_student_copies(args.src, args.out):
-            print(path)
-        return 0
-    if args.command == "mark":
-        for path in mark(args.src):
-            print(path)
-        return 0
-    if args.command == "points":
-        for name, row in points_table(args.src).items():
-            print(f"{name:40} {row['exercises']:3d} exercises {row['questions']:3d} questions "
-                  f"{row['autograded']:5.1f} autograded + {row['by_hand']:4.1f} by hand")
-        return 0
-    if args.command == "numbers":
-        results = results_text(Path(args.src).resolve().parent if Path(args.src).is_dir() else Path(args.src).resolve().parents[1])
-        bad = 0
-        for path in _notebooks(args.src):
-            for problem in unbacked_numbers(_read(path), results):
-                print(f"{path}: {problem}")
-                bad += 1
-        return 1 if bad else 0
-    bad = 0
-    for path in _notebooks(args.src):
-        for problem in convention_problems(_read(path)):
-            print(f"{path}: {problem}")
-            bad += 1
-    return 1 if bad else 0
-
-
-if __name__ == "__main__":
-    try:
-        raise SystemExit(main())
-    except SmlibError as error:  # one line naming the notebook and the line, as the smlib CLI does
-        print(f"error: {error}", file=sys.stderr)
-        raise SystemExit(1) from None

@@ -1,6 +1,6 @@
 """Answers to the course's exercises, right and wrong, for ``tests/test_exercises.py``.
 
-For every check in ``smlib.exercises`` this module registers the teachers' answer (it must
+For every check in ``course.checks`` this module registers the teachers' answer (it must
 pass), at least three plausible wrong answers a student might write (each must fail) and an
 answer that only calls the library (it must fail too: the library is switched off while a
 check runs). Each answer is the tuple of arguments the check takes. One section per notebook.
@@ -12,7 +12,7 @@ from typing import Any, Callable
 
 import torch
 
-from smlib import exercises
+from course import checks as exercises
 
 #: check name -> {"check": the check, "right": [answers], "wrong": {label: answer}, "library": answer}
 EXERCISES: dict[str, dict[str, Any]] = {}

@@ -1,0 +1,60 @@
+"""`python -m course`: student copies, nbgrader metadata and the convention checks of the notebooks."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from smlib.errors import SmlibError
+
+from course.notebooks import _notebooks, _read, convention_problems, mark, points_table, results_text, unbacked_numbers, write_student_copies
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m course", description="The notebooks as a graded course")
+    sub = parser.add_subparsers(dest="command", required=True)
+    student = sub.add_parser("student", help="write student copies with solutions and answers removed")
+    student.add_argument("src", type=Path, help="a notebook or a folder of notebooks")
+    student.add_argument("out", type=Path, help="folder for the student copies")
+    for name, text in (("check", "list notebooks that break the course convention"),
+                       ("numbers", "list numbers in the text that no output or results file backs"),
+                       ("mark", "write nbgrader metadata into the notebooks"),
+                       ("points", "print the exercises and points of each notebook")):
+        sub.add_parser(name, help=text).add_argument("src", type=Path)
+    args = parser.parse_args(argv)
+    if args.command == "student":
+        for path in write_student_copies(args.src, args.out):
+            print(path)
+        return 0
+    if args.command == "mark":
+        for path in mark(args.src):
+            print(path)
+        return 0
+    if args.command == "points":
+        for name, row in points_table(args.src).items():
+            print(f"{name:40} {row['exercises']:3d} exercises {row['questions']:3d} questions "
+                  f"{row['autograded']:5.1f} autograded + {row['by_hand']:4.1f} by hand")
+        return 0
+    if args.command == "numbers":
+        results = results_text(Path(args.src).resolve().parent if Path(args.src).is_dir() else Path(args.src).resolve().parents[1])
+        bad = 0
+        for path in _notebooks(args.src):
+            for problem in unbacked_numbers(_read(path), results):
+                print(f"{path}: {problem}")
+                bad += 1
+        return 1 if bad else 0
+    bad = 0
+    for path in _notebooks(args.src):
+        for problem in convention_problems(_read(path)):
+            print(f"{path}: {problem}")
+            bad += 1
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    try:
+        raise SystemExit(main())
+    except SmlibError as error:  # one line naming the notebook and the line, as the smlib CLI does
+        print(f"error: {error}", file=sys.stderr)
+        raise SystemExit(1) from None
