@@ -6,7 +6,7 @@
     python data_scripts/get_xia.py --dest data/xia --from-dir /some/copy
     python data_scripts/get_xia.py --dest data/xia --base-url https://mirror.example/xia/
 
-Same as ``python -m smlib.download``; then ``export SMLIB_DATA=data/xia``.
+Same as ``smlib download``; then ``export SMLIB_DATA=data/xia``.
 """
 
 import sys
@@ -15,7 +15,7 @@ from pathlib import Path
 # Runs from a source checkout without installing smlib.
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from smlib.download import main  # noqa: E402
+from smlib.cli import main  # noqa: E402
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(main(["download", *sys.argv[1:]]))

@@ -22,20 +22,18 @@ Layout under ``out_dir``::
     results/ablation_<preset>_summary.csv   one row per variant, over seeds
     results/ablation_<preset>.png       FIDs with intervals, and ratios next to the paper's
 
-``python -m smlib ablate --preset cpu --out ablation/`` runs it; finished runs are skipped and
+``smlib ablate --preset cpu --out ablation/`` runs it; finished runs are skipped and
 interrupted ones resume, so the command can simply be started again.
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import hashlib
 import json
 import math
 import os
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -47,7 +45,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
 
 from smlib.classifiers import Classifiers, load_classifiers, train_classifiers
-from smlib.config import data_dir, fast_mode
+from smlib.config import fast_mode
 from smlib.data import PreparedData, load_dataset
 from smlib.errors import CheckpointError, SmlibError
 from smlib.evaluate import evaluate_model
@@ -138,7 +136,8 @@ def named_budget(preset: str | Budget) -> Budget:
 
 def resolve_budget(preset: str | Budget) -> Budget:
     """``named_budget(preset)``, except that in fast mode (``SMLIB_FAST=1``) every preset NAME
-    gives ``quick``; a ``Budget`` object is used as it is."""
+    gives ``quick``; a ``Budget`` object is used as it is. ``run_ablation`` takes its budget as
+    given: a caller that follows fast mode (``smlib ablate``) resolves the name with this first."""
     budget = named_budget(preset)
     return BUDGETS["quick"] if fast_mode() and not isinstance(preset, Budget) else budget
 
@@ -424,14 +423,13 @@ def run_ablation(preset: str | Budget, data: PreparedData | str | os.PathLike, o
                  say: Callable[[str], None] = print) -> AblationResult:
     """Train and evaluate every ``variant`` x ``seed`` the same way; write the tables and chart.
 
-    ``preset``: ``quick`` | ``cpu`` | ``gpu`` (``BUDGETS``; fast mode forces ``quick``) or a ``Budget``.
+    ``preset``: ``quick`` | ``cpu`` | ``gpu`` (``BUDGETS``) or a ``Budget`` (fast mode's is
+    ``resolve_budget(preset)``).
     ``max_steps`` / ``n_samples`` override the budget's for every variant alike. Runs live in
     ``out_dir/runs/<variant>-s<seed>/``; finished ones are skipped and interrupted ones resume.
     The results go to ``results_dir`` (default ``out_dir/results``).
     """
-    budget = resolve_budget(preset)
-    if budget.name != preset and not isinstance(preset, Budget):
-        say(f"fast mode (SMLIB_FAST=1): using the quick budget instead of {preset!r}")
+    budget = named_budget(preset)
     names = [_variant(v).name for v in ([variants] if isinstance(variants, str) else variants)]
     if not names or not seeds:
         raise SmlibError("run_ablation needs at least one variant and one seed")
@@ -564,43 +562,3 @@ def plot_ablation(summary: list[dict[str, Any]], rows: list[dict[str, Any]] = ()
     if title:
         fig.suptitle(f"Tables 2-3 reproduced ({title})")
     return fig
-
-
-# ----------------------------------------------------------------------------- CLI
-
-
-def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", choices=tuple(BUDGETS), default="cpu",
-                        help="budget: quick (seconds), cpu (~50 min on 2 cores), gpu (reference scale)")
-    parser.add_argument("--data", help="BVH folder, mocap_xia.zip or prepared .npz "
-                                       "(default: $SMLIB_DATA or the downloaded 56-file subset)")
-    parser.add_argument("--out", required=True, type=Path, help="study folder (runs/, classifiers.pt, results/)")
-    parser.add_argument("--results", type=Path, help="where the CSVs and the chart go (default OUT/results)")
-    parser.add_argument("--variants", nargs="+", choices=tuple(VARIANTS), default=list(VARIANTS), metavar="VARIANT",
-                        help=f"which models (default all): {', '.join(VARIANTS)}")
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0], metavar="SEED", help="training seeds (default 0)")
-    parser.add_argument("--max-steps", type=int, help="training steps per variant (default: the budget's)")
-    parser.add_argument("--n-samples", type=int, help="generated windows per evaluation (default: the budget's)")
-    parser.add_argument("--device", help="auto, cpu or cuda[:N] (default: the budget's)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
-
-
-def cli_main(args: argparse.Namespace) -> int:
-    source = args.data if args.data is not None else data_dir()
-    if source is None:
-        from smlib.xia import ensure_xia
-
-        source = ensure_xia()
-    start = time.perf_counter()
-    result = run_ablation(args.preset, load_dataset(source, progress=not args.quiet), args.out,
-                          variants=args.variants, seeds=args.seeds, max_steps=args.max_steps,
-                          n_samples=args.n_samples, progress=not args.quiet, results_dir=args.results,
-                          device=args.device)
-    print(result.table())
-    agreement = compare_with_paper(result.summary)
-    print(f"\nKendall tau (measured vs paper order): {agreement['kendall_tau']:.2f}; pairs ordered as in the "
-          f"paper {len(agreement['agree'])}, the other way {len(agreement['disagree'])}, within the "
-          f"intervals {len(agreement['unresolved'])}")
-    print(f"wrote {result.csv_path}, {result.summary_path.name} and {result.figure_path.name} "
-          f"in {time.perf_counter() - start:.0f} s")
-    return 0

@@ -1,4 +1,4 @@
-"""Prepared data: the Xia clips as features, split, windowed and normalised, cached; the ``prepare`` CLI.
+"""Prepared data: the Xia clips as features, split, windowed and normalised, cached.
 
 Pipeline (reference pipeline sections 1-4; each step lives in its own module):
 
@@ -18,7 +18,6 @@ Names owned by the modules above are also importable from here.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import os
 import tempfile
@@ -430,32 +429,3 @@ def load_dataset(
             pass  # stale or damaged cache: rebuild it
     return prepare(src, cached, progress, split=split, validation=validation, std_floor=std_floor,
                    quaternion_signs=quaternion_signs)
-
-
-# ----------------------------------------------------------------------------------------------
-# CLI: smlib prepare
-
-
-def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", help="BVH folder, mocap_xia.zip or prepared .npz "
-                                       "(default: $SMLIB_DATA, else the downloaded 56-file subset)")
-    parser.add_argument("--out", help="the .npz to write (default: the cache, ~/.cache/smlib/prepared/)")
-    parser.add_argument("--split", choices=SPLIT_RULES, default="auto", help="held-out rule (see smlib.xia)")
-    parser.add_argument("--validation", action="store_true",
-                        help="also carve validation clips out of the training clips (for recipe decisions)")
-    parser.add_argument("--std-floor", type=float, default=DEFAULT_STD_FLOOR,
-                        help=f"floor on the per-channel stds (reference: {REFERENCE_STD_FLOOR:g})")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def cli_main(args: argparse.Namespace) -> int:
-    src = args.data if args.data is not None else ensure_xia(progress=not args.quiet)
-    settings = {"split": args.split, "validation": args.validation, "std_floor": args.std_floor}
-    if args.out is None:
-        data = load_dataset(src, progress=not args.quiet, **settings)
-    else:
-        data = prepare(src, args.out, progress=not args.quiet, **settings)
-    print(data.summary())
-    if args.out is not None:
-        print(f"wrote {args.out}")
-    return 0

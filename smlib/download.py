@@ -8,13 +8,12 @@ Three sources:
   ``extract_zip(zip, dest)`` unpacks its clips, ``rest.bvh`` skipped;
 - a local copy: ``copy_from_dir(src, dest)``.
 
-Command line: ``python -m smlib.download --dest DIR [--zip Z | --from-dir D | --base-url U]``
-(``data_scripts/get_xia.py`` in a source checkout is the same command).
+Command line: ``smlib download --dest DIR [--zip Z | --from-dir D | --base-url U]`` (``smlib.cli.download``);
+``python -m smlib.download`` and, in a source checkout, ``data_scripts/get_xia.py`` are the same command.
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import os
 import shutil
@@ -201,34 +200,7 @@ def get_xia(
     return download_subset(dest, base_url=base_url, verify=verify, progress=progress)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="get_xia", description="Fetch the Xia BVH files, verified by sha256."
-    )
-    parser.add_argument("--dest", required=True, help="folder to fill with .bvh files")
-    source = parser.add_mutually_exclusive_group()
-    source.add_argument("--zip", help="the full release mocap_xia.zip (572 clips)")
-    source.add_argument("--from-dir", help="a local folder of .bvh files")
-    source.add_argument(
-        "--base-url", help=f"mirror of the subset (default: $SMLIB_XIA_URL, else {XIA_URL})"
-    )
-    parser.add_argument(
-        "--no-verify", action="store_true", help="accept files whose sha256 differs"
-    )
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    args = parser.parse_args(argv)
-    try:
-        folder = get_xia(
-            args.dest, args.zip, args.from_dir, args.base_url,
-            verify=not args.no_verify, progress=not args.quiet,
-        )
-    except DataError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    count = sum(1 for _ in folder.glob("*.bvh"))
-    print(f"{count} BVH files in {folder}; use them with SMLIB_DATA={folder}")
-    return 0
-
-
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from smlib.cli import main
+
+    raise SystemExit(main(["download", *sys.argv[1:]]))

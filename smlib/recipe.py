@@ -1,7 +1,8 @@
 """The training recipe: ``TrainConfig`` (everything that defines a run), its presets and variants.
 
 ``TrainConfig.preset("cpu")`` is the laptop-sized recipe the pretrained model was trained with;
-``TrainConfig.preset("gpu")`` the reference-scale one (paper Table 1). ``apply_variant`` turns a
+``TrainConfig.preset("gpu")`` the reference-scale one (paper Table 1). A preset is a plain value;
+fast mode (``SMLIB_FAST=1``) is applied by whoever trains it, with ``apply_fast_mode``. ``apply_variant`` turns a
 recipe into one row of the paper's ablation (Table 3) or comparison (Table 2): which loss terms
 are off comes from ``smlib.losses.ABLATIONS``, which network a baseline uses from
 ``BASELINE_NETWORKS``; those two tables are the only place the variants are defined.
@@ -18,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from smlib import losses
-from smlib.config import budget, dataclass_from_dict
+from smlib.config import dataclass_from_dict, fast_mode
 from smlib.diffusion import SCHEDULES
 from smlib.errors import SmlibError
 from smlib.losses import LossWeights
@@ -37,6 +38,9 @@ TIMESTEP_SAMPLING = ("uniform", "antithetic")
 PHYSICAL_WEIGHTINGS = ("alpha_bar", "snr", "none")
 #: Settings that may change when a run is resumed; everything else must match the checkpoint.
 RESUMABLE_KEYS = ("max_steps", "checkpoint_every", "log_every", "device", "compile")
+#: Fast mode's training budget (``apply_fast_mode``): enough steps to run every part of the loop.
+FAST_MAX_STEPS = 20
+FAST_CHECKPOINT_EVERY = 10
 
 
 @dataclass
@@ -75,8 +79,8 @@ class TrainConfig:
     @classmethod
     def preset(cls, name: str, baseline: str | None = None) -> TrainConfig:
         """``cpu``: the laptop-sized model; ``gpu``: the reference-scale network with Table 1's batch
-        of 128. Fast mode shrinks ``max_steps``. ``baseline`` ("ddpm" | "findlay") gives a Table 2
-        comparison model (``apply_variant``)."""
+        of 128. The same value whatever the environment (``apply_fast_mode`` shrinks it for fast mode).
+        ``baseline`` ("ddpm" | "findlay") gives a Table 2 comparison model (``apply_variant``)."""
         if name not in PRESETS:
             raise SmlibError(f"unknown training preset {name!r}; valid presets: {', '.join(PRESETS)}")
         if name == "cpu":
@@ -85,11 +89,9 @@ class TrainConfig:
             # 30 (D10); 7500 steps of batch 64.
             model = ModelConfig.preset("cpu", prediction="x0", preconditioning="edm", root_frame="local")
             weights = LossWeights(physical_target="data", velocity=30.0, acceleration=30.0, foot_skate=30.0)
-            cfg = cls(model=model, losses=weights, batch_size=64, max_steps=budget(7_500, 20),
-                      checkpoint_every=budget(500, 10))
+            cfg = cls(model=model, losses=weights, batch_size=64, max_steps=7_500, checkpoint_every=500)
         else:
-            cfg = cls(model=ModelConfig.preset("gpu"), batch_size=128,
-                      max_steps=budget(200_000, 20), checkpoint_every=budget(5000, 10))
+            cfg = cls(model=ModelConfig.preset("gpu"), batch_size=128, max_steps=200_000, checkpoint_every=5000)
         return apply_variant(cfg, baseline) if baseline is not None else cfg
 
     def to_dict(self) -> dict[str, Any]:
@@ -131,6 +133,14 @@ class TrainConfig:
         """The generator's loss terms this recipe computes (``LossWeights.active_terms`` for its
         network); they are the history's loss columns."""
         return list(self.losses.active_terms(self.model.multitask))
+
+
+def apply_fast_mode(cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` with fast mode's budget (``FAST_MAX_STEPS`` steps, a checkpoint every
+    ``FAST_CHECKPOINT_EVERY``) when ``SMLIB_FAST=1``; ``cfg`` itself otherwise."""
+    if not fast_mode():
+        return cfg
+    return dataclasses.replace(cfg, max_steps=FAST_MAX_STEPS, checkpoint_every=FAST_CHECKPOINT_EVERY)
 
 
 def apply_variant(cfg: TrainConfig, variant: str) -> TrainConfig:

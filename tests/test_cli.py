@@ -1,12 +1,20 @@
-"""The command line: the command list, --version, and one way to fail (one line, exit 1)."""
+"""The command line: the command list, --version, and one way to fail (one line, exit 1); only
+``smlib.cli`` knows argparse, and fast mode is applied there, not in the presets."""
 
+import ast
+import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from smlib import __version__
 from smlib.cli import COMMANDS, command_parser, main
+
+PACKAGE = Path(__file__).resolve().parent.parent / "smlib"
+#: Modules that leave the package (the course tools) and still parse their own command line.
+ARGPARSE_EXEMPT = {"course.py", "exercises.py"}
 
 
 def run_cli(*args: str, **env: str) -> subprocess.CompletedProcess:
@@ -37,9 +45,39 @@ def test_unknown_command_names_the_valid_ones():
 def test_every_command_module_follows_the_cli_contract():
     import importlib
 
-    for module_name, _ in COMMANDS.values():
+    for name, (module_name, _) in COMMANDS.items():
+        assert module_name == f"smlib.cli.{name}"
         module = importlib.import_module(module_name)
-        assert callable(module.add_cli_arguments) and callable(module.cli_main), module_name
+        assert callable(module.add_arguments) and callable(module.run), module_name
+
+
+def _imports(path: Path) -> set[str]:
+    """The top-level module names ``path`` imports anywhere in its code."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        if isinstance(node, ast.Import):
+            names.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+def test_only_the_cli_package_imports_argparse():
+    modules = sorted(PACKAGE.rglob("*.py"))
+    assert PACKAGE / "cli" / "train.py" in modules and "argparse" in _imports(PACKAGE / "cli" / "train.py")
+    outside = [p.relative_to(PACKAGE).as_posix() for p in modules
+               if "cli" not in p.relative_to(PACKAGE).parts and p.name not in ARGPARSE_EXEMPT]
+    assert outside and not [m for m in outside if "argparse" in _imports(PACKAGE / m)]
+
+
+@pytest.mark.parametrize("fast, steps, every", [("0", 7_500, 500), ("1", 20, 10)])
+def test_train_applies_fast_mode_to_the_preset(monkeypatch, capsys, fast, steps, every):
+    monkeypatch.setenv("SMLIB_FAST", fast)
+    assert main(["train", "--preset", "cpu", "--print-config"]) == 0
+    cfg = json.loads(capsys.readouterr().out)
+    assert (cfg["max_steps"], cfg["checkpoint_every"]) == (steps, every)
+    assert main(["train", "--preset", "cpu", "--max-steps", "7", "--print-config"]) == 0
+    assert json.loads(capsys.readouterr().out)["max_steps"] == 7
 
 
 @pytest.mark.parametrize("name", list(COMMANDS))

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from smlib import data, download
+from smlib import cli, data, download
 from smlib.errors import DataError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -166,12 +166,13 @@ def test_copy_from_dir_checks_known_files(bvh_dir, tmp_path):
 
 def test_get_xia_script_and_cli(served, bvh_dir, tmp_path, capsys):
     server, _ = served
-    assert download.main(["--dest", str(tmp_path / "a"), "--base-url", server.url, "--quiet"]) == 0
+    assert cli.main(["download", "--dest", str(tmp_path / "a"), "--base-url", server.url, "--quiet"]) == 0
     assert "56 BVH files" in capsys.readouterr().out
-    assert download.main(["--dest", str(tmp_path / "b"), "--from-dir", str(tmp_path / "no")]) == 1
+    assert cli.main(["download", "--dest", str(tmp_path / "b"), "--from-dir", str(tmp_path / "no")]) == 1
     assert "no such folder" in capsys.readouterr().err
-    script = ROOT / "data_scripts" / "get_xia.py"
-    args = [sys.executable, str(script), "--dest", str(tmp_path / "c"), "--from-dir", str(bvh_dir)]
-    result = subprocess.run(args + ["--quiet"], capture_output=True, text=True, timeout=60)
-    assert result.returncode == 0, result.stderr
-    assert len(list((tmp_path / "c").glob("*.bvh"))) == 56
+    script = [str(ROOT / "data_scripts" / "get_xia.py")]
+    for folder, command in (("c", script), ("d", ["-m", "smlib.download"])):
+        args = [sys.executable, *command, "--dest", str(tmp_path / folder), "--from-dir", str(bvh_dir)]
+        result = subprocess.run(args + ["--quiet"], capture_output=True, text=True, timeout=60)
+        assert result.returncode == 0, result.stderr
+        assert len(list((tmp_path / folder).glob("*.bvh"))) == 56

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from smlib import losses
+from smlib import losses, recipe
 from smlib import train as T
 from smlib.errors import SmlibError
 from tiny import TINY
@@ -32,11 +32,16 @@ def test_presets_and_config_round_trip():
         dataclasses.replace(T.TrainConfig(), timestep_sampling="stratified").validate()
 
 
-def test_fast_mode_shrinks_steps(monkeypatch):
-    monkeypatch.setenv("SMLIB_FAST", "0")
-    full = T.TrainConfig.preset("cpu").max_steps
+@pytest.mark.parametrize("name", ["cpu", "gpu"])
+def test_presets_ignore_fast_mode_and_apply_fast_mode_shrinks_them(monkeypatch, name):
+    monkeypatch.delenv("SMLIB_FAST", raising=False)
+    plain = T.TrainConfig.preset(name)
+    assert recipe.apply_fast_mode(plain) is plain
     monkeypatch.setenv("SMLIB_FAST", "1")
-    assert T.TrainConfig.preset("cpu").max_steps < full
+    assert T.TrainConfig.preset(name) == plain and plain.max_steps == {"cpu": 7_500, "gpu": 200_000}[name]
+    fast = recipe.apply_fast_mode(plain)
+    assert (fast.max_steps, fast.checkpoint_every) == (recipe.FAST_MAX_STEPS, recipe.FAST_CHECKPOINT_EVERY) == (20, 10)
+    assert dataclasses.replace(fast, max_steps=plain.max_steps, checkpoint_every=plain.checkpoint_every) == plain
 
 
 def test_switches_and_baselines_choose_the_terms():

@@ -1,8 +1,9 @@
-"""``smlib <command>`` (also ``python -m smlib <command>``): prepare, train, sample, evaluate, ablate.
+"""``smlib <command>`` (also ``python -m smlib <command>``): prepare, train, sample, evaluate, ablate, download.
 
-Each command lives in the module that owns the concept; that module provides
-``add_cli_arguments(parser)`` and ``cli_main(args) -> int``. Modules load lazily so that
-``smlib --help`` is instant.
+The command line lives in this package, one module per command (``smlib.cli.train`` is
+``smlib train``); each provides ``add_arguments(parser)`` and ``run(args) -> int`` and turns the
+parsed options into plain arguments of library functions, so no library module knows argparse.
+Command modules load lazily so that ``smlib --help`` is instant.
 
 One way to fail: a command raises ``SmlibError`` (bad input: a missing file, an unknown style, a
 truncated BVH, ...); ``main`` catches it once, prints one line ``error: ...`` on stderr and
@@ -19,22 +20,27 @@ import sys
 from smlib import __version__
 from smlib.errors import SmlibError
 
+__all__ = ["COMMANDS", "PROG", "build_parser", "command_parser", "main"]
+
 PROG = "smlib"
+#: Each command: the module of this package that holds it, and its one-line help.
 COMMANDS = {
-    "prepare": ("smlib.data", "build the cached Xia dataset (.npz) from a BVH folder or zip"),
-    "train": ("smlib.train", "train the multi-task denoiser (presets cpu and gpu)"),
-    "sample": ("smlib.sampling", "generate styled clips, transfer or edit a clip; export BVH/GIF/MP4"),
-    "evaluate": ("smlib.evaluate", "FID, KID, accuracies, diversity, foot skating, jitter"),
-    "ablate": ("smlib.ablation", "train and evaluate the paper's comparison and ablation"),
+    "prepare": ("smlib.cli.prepare", "build the cached Xia dataset (.npz) from a BVH folder or zip"),
+    "train": ("smlib.cli.train", "train the multi-task denoiser (presets cpu and gpu)"),
+    "sample": ("smlib.cli.sample", "generate styled clips, transfer or edit a clip; export BVH/GIF/MP4"),
+    "evaluate": ("smlib.cli.evaluate", "FID, KID, accuracies, diversity, foot skating, jitter"),
+    "ablate": ("smlib.cli.ablate", "train and evaluate the paper's comparison and ablation"),
+    "download": ("smlib.cli.download", "fetch the Xia BVH files into a folder, each checked against its sha256"),
 }
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
     """Shows every option's default in ``--help`` and keeps the description's line breaks; an
-    option whose help already says its default (``default: the pretrained model``) keeps its words."""
+    option whose help already says its default (``default: the pretrained model``) keeps its words,
+    and a required option or one without a default shows none."""
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
-        if action.help and "default" in action.help.lower():
+        if action.help and ("default" in action.help.lower() or action.required or action.default is None):
             return action.help
         return super()._get_help_string(action)
 
@@ -49,10 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def command_parser(name: str) -> argparse.ArgumentParser:
-    """The parser of ``smlib <name>``, with the owning module's options."""
+    """The parser of ``smlib <name>``, with its command module's options."""
     module = importlib.import_module(COMMANDS[name][0])
     parser = argparse.ArgumentParser(prog=f"{PROG} {name}", description=COMMANDS[name][1], formatter_class=_Formatter)
-    module.add_cli_arguments(parser)
+    module.add_arguments(parser)
     return parser
 
 
@@ -70,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     args = command_parser(name).parse_args(argv[1:])
     module = importlib.import_module(COMMANDS[name][0])
     try:
-        return int(module.cli_main(args) or 0)
+        return int(module.run(args) or 0)
     except SmlibError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
