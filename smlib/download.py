@@ -8,8 +8,8 @@ Three sources:
   ``extract_zip(zip, dest)`` unpacks its clips, ``rest.bvh`` skipped;
 - a local copy: ``copy_from_dir(src, dest)``.
 
-Command line: ``smlib download --dest DIR [--zip Z | --from-dir D | --base-url U]`` (``smlib.cli.download``);
-``python -m smlib.download`` and, in a source checkout, ``data_scripts/get_xia.py`` are the same command.
+Command line: ``smlib download --dest DIR [--zip Z | --from-dir D | --base-url U]``
+(``smlib.cli.download``; ``data_scripts/get_xia.py`` in a source checkout is the same command).
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
-import sys
 import urllib.error
 import urllib.request
 import zipfile
@@ -198,9 +197,3 @@ def get_xia(
     if from_dir is not None:
         return copy_from_dir(from_dir, dest, verify=verify)
     return download_subset(dest, base_url=base_url, verify=verify, progress=progress)
-
-
-if __name__ == "__main__":
-    from smlib.cli import main
-
-    raise SystemExit(main(["download", *sys.argv[1:]]))

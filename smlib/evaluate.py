@@ -545,7 +545,7 @@ def format_transfer(result: dict[str, Any]) -> str:
 
 
 # ----------------------------------------------------------------------------------------------
-# CLI: smlib evaluate
+# the printed summary (what smlib evaluate prints)
 # ----------------------------------------------------------------------------------------------
 
 #: (key, label, key of the same measurement on real clips)

@@ -2,9 +2,9 @@
 
 ``TrainConfig.preset("cpu")`` is the laptop-sized recipe the pretrained model was trained with;
 ``TrainConfig.preset("gpu")`` the reference-scale one (paper Table 1). A preset is a plain value;
-fast mode (``SMLIB_FAST=1``) is applied by whoever trains it, with ``apply_fast_mode``. ``apply_variant`` turns a
-recipe into one row of the paper's ablation (Table 3) or comparison (Table 2): which loss terms
-are off comes from ``smlib.losses.ABLATIONS``, which network a baseline uses from
+whoever trains it applies fast mode (``SMLIB_FAST=1``) with ``apply_fast_mode``. ``apply_variant``
+turns a recipe into one row of the paper's ablation (Table 3) or comparison (Table 2): which loss
+terms are off comes from ``smlib.losses.ABLATIONS``, which network a baseline uses from
 ``BASELINE_NETWORKS``; those two tables are the only place the variants are defined.
 
 This module is what the trainer (``smlib.train``) and the run loader (``smlib.runs``) share, so

@@ -227,6 +227,8 @@ def write_outputs(out: str | os.PathLike, features: np.ndarray, names: Sequence[
 
     out = Path(out)
     written = []
+    if bvh or gif or mp4:
+        out.mkdir(parents=True, exist_ok=True)
     clips: list[Any] = list(features)
     if cleanup and (bvh or gif or mp4):
         clips = [postprocess.remove_foot_skating(f) for f in features]

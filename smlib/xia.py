@@ -56,7 +56,7 @@ Labels = str | int | Sequence[str | int]
 TEST_QUOTA = {"walk": 3, "run": 1, "jump": 1, "kick": 1, "punch": 1, "trans": 0}
 
 HOW_TO_GET_DATA = (
-    "Get the 56-file public subset with `python -m smlib.download --dest DIR` and set "
+    "Get the 56-file public subset with `smlib download --dest DIR` and set "
     "SMLIB_DATA=DIR; for the full release add `--zip mocap_xia.zip`, or pass the zip itself to "
     "`smlib prepare --data`."
 )

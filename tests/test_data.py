@@ -93,7 +93,7 @@ def test_missing_or_empty_folders_say_how_to_get_the_data(tmp_path):
             D.load_dataset(path, cache_dir=tmp_path / "cache")
         message = str(error.value)
         assert str(path) in message
-        assert "python -m smlib.download" in message and "SMLIB_DATA" in message and "mocap_xia.zip" in message
+        assert "smlib download --dest" in message and "SMLIB_DATA" in message and "mocap_xia.zip" in message
 
 
 def test_a_misnamed_file_in_a_folder_is_named(tmp_path):

@@ -116,7 +116,7 @@ def test_ensure_xia_downloads_once_into_its_folder(served, tmp_path, monkeypatch
     assert data.ensure_xia(dest) == dest and len(list(dest.glob("*.bvh"))) == 56
     assert data.ensure_xia(dest) == dest and len(server.requests) == 56
     monkeypatch.setenv("SMLIB_XIA_URL", "http://127.0.0.1:1/")
-    with pytest.raises(DataError, match=r"(?s)could not be fetched.*python -m smlib.download.*mocap_xia.zip"):
+    with pytest.raises(DataError, match=r"(?s)could not be fetched.*smlib download.*mocap_xia.zip"):
         data.ensure_xia(tmp_path / "other")
 
 
@@ -171,7 +171,7 @@ def test_get_xia_script_and_cli(served, bvh_dir, tmp_path, capsys):
     assert cli.main(["download", "--dest", str(tmp_path / "b"), "--from-dir", str(tmp_path / "no")]) == 1
     assert "no such folder" in capsys.readouterr().err
     script = [str(ROOT / "data_scripts" / "get_xia.py")]
-    for folder, command in (("c", script), ("d", ["-m", "smlib.download"])):
+    for folder, command in (("c", script), ("d", ["-m", "smlib", "download"])):
         args = [sys.executable, *command, "--dest", str(tmp_path / folder), "--from-dir", str(bvh_dir)]
         result = subprocess.run(args + ["--quiet"], capture_output=True, text=True, timeout=60)
         assert result.returncode == 0, result.stderr

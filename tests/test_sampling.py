@@ -16,6 +16,7 @@ from smlib.normalize import Normalizer
 from smlib.postprocess import remove_foot_skating
 from smlib.files import to_storable
 from smlib.runs import CHECKPOINT_FORMAT, Run, save_checkpoint
+from smlib.skeleton import UNIT_SCALES
 from smlib.windows import make_windows
 from tiny import tiny_run
 
@@ -169,3 +170,21 @@ def test_cli_rejects_unknown_labels_with_the_valid_names(run, tmp_path, capsys):
     write_checkpoint(run, tmp_path / "run")
     assert main(["sample", "--checkpoint", str(tmp_path / "run"), "--style", "grumpy", "--out", str(tmp_path / "o")]) == 1
     assert "valid styles: angry, childlike, depressed, neutral" in capsys.readouterr().err
+
+
+def test_save_samples_and_write_outputs_take_plain_values(clips, tmp_path):
+    features = np.stack([clips["neutral_01_000"][:16], clips["old_13_000"][:16]])  # [2, 16, 132]
+    out = tmp_path / "plain"
+    path = sampling.save_samples(out, features, np.array([3, 4]), np.array([0, 0]), ["a", "b"], seed=7,
+                                 sampling_steps=3, sampler="ddim")
+    saved = np.load(path)
+    assert path == out / "samples.npz" and saved["features"].dtype == np.float32
+    assert np.allclose(saved["features"], features, atol=1e-6) and saved["names"].tolist() == ["a", "b"]
+    assert (int(saved["seed"]), int(saved["sampling_steps"]), str(saved["sampler"])) == (7, 3, "ddim")
+    assert sampling.write_outputs(out, features, ["a", "b"]) == []  # nothing asked, nothing written
+    written = sampling.write_outputs(out, features, ["a", "b"], bvh=True, units="m")
+    assert written == [out / "a.bvh", out / "b.bvh"] and sorted(p.name for p in out.iterdir()) == [
+        "a.bvh", "b.bvh", "samples.npz"]
+    native = sampling.write_outputs(tmp_path / "native", features, ["a", "b"], bvh=True)  # a new folder
+    metres = read_bvh(written[0]).world_positions()
+    assert np.allclose(read_bvh(native[0]).world_positions() * UNIT_SCALES["m"], metres, atol=1e-4)

@@ -1,5 +1,5 @@
 """``smlib download``: fetch the Xia BVH files into a folder (``download.get_xia``), each checked
-against its sha256; ``python -m smlib.download`` and ``data_scripts/get_xia.py`` run it too."""
+against its sha256; ``data_scripts/get_xia.py`` runs it too."""
 
 from __future__ import annotations
 
