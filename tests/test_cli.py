@@ -13,8 +13,6 @@ from smlib import __version__
 from smlib.cli import COMMANDS, command_parser, main
 
 PACKAGE = Path(__file__).resolve().parent.parent / "smlib"
-#: Modules that leave the package (the course tools) and still parse their own command line.
-ARGPARSE_EXEMPT = {"course.py", "exercises.py"}
 
 
 def run_cli(*args: str, **env: str) -> subprocess.CompletedProcess:
@@ -65,9 +63,8 @@ def _imports(path: Path) -> set[str]:
 def test_only_the_cli_package_imports_argparse():
     modules = sorted(PACKAGE.rglob("*.py"))
     assert PACKAGE / "cli" / "train.py" in modules and "argparse" in _imports(PACKAGE / "cli" / "train.py")
-    outside = [p.relative_to(PACKAGE).as_posix() for p in modules
-               if "cli" not in p.relative_to(PACKAGE).parts and p.name not in ARGPARSE_EXEMPT]
-    assert outside and not [m for m in outside if "argparse" in _imports(PACKAGE / m)]
+    outside = [p.relative_to(PACKAGE).as_posix() for p in modules if "cli" not in p.relative_to(PACKAGE).parts]
+    assert len(outside) > 20 and [m for m in outside if "argparse" in _imports(PACKAGE / m)] == []
 
 
 @pytest.mark.parametrize("fast, steps, every", [("0", 7_500, 500), ("1", 20, 10)])
