@@ -8,7 +8,8 @@ from pathlib import Path
 
 from smlib.errors import SmlibError
 
-from course.notebooks import _notebooks, _read, convention_problems, mark, points_table, results_text, unbacked_numbers, write_student_copies
+from course.notebooks import (_notebooks, _read, convention_problems, mark, output_texts, points_table, results_text,
+                              run_time_problems, unbacked_numbers, write_run_times, write_student_copies)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -22,7 +23,12 @@ def main(argv: list[str] | None = None) -> int:
                        ("mark", "write nbgrader metadata into the notebooks"),
                        ("points", "print the exercises and points of each notebook")):
         sub.add_parser(name, help=text).add_argument("src", type=Path)
+    runtimes = sub.add_parser("runtimes", help="compare each header's run time with the committed run's measured time")
+    runtimes.add_argument("src", type=Path)
+    runtimes.add_argument("--write", action="store_true", help="rewrite the headers from the measured times")
     args = parser.parse_args(argv)
+    if args.command == "runtimes":
+        return _runtimes(args.src, args.write)
     if args.command == "student":
         for path in write_student_copies(args.src, args.out):
             print(path)
@@ -40,13 +46,26 @@ def main(argv: list[str] | None = None) -> int:
         results = results_text(Path(args.src).resolve().parent if Path(args.src).is_dir() else Path(args.src).resolve().parents[1])
         bad = 0
         for path in _notebooks(args.src):
-            for problem in unbacked_numbers(_read(path), results):
+            for problem in unbacked_numbers(_read(path), results, output_texts(path.parent)):
                 print(f"{path}: {problem}")
                 bad += 1
         return 1 if bad else 0
     bad = 0
     for path in _notebooks(args.src):
         for problem in convention_problems(_read(path)):
+            print(f"{path}: {problem}")
+            bad += 1
+    return 1 if bad else 0
+
+
+def _runtimes(src: Path, write: bool) -> int:
+    """List the notebooks whose header's run time is off the measured one; with ``write``, fix them."""
+    if write:
+        for path in write_run_times(src):
+            print(f"{path}: run time rewritten")
+    bad = 0
+    for path in _notebooks(src):
+        for problem in run_time_problems(_read(path)):
             print(f"{path}: {problem}")
             bad += 1
     return 1 if bad else 0

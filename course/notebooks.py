@@ -175,8 +175,14 @@ def convention_problems(notebook: dict) -> list[str]:
 # ----------------------------------------------------------------------------------------------
 
 _NUMBER = re.compile(r"(?<![\w.])(\d+(?:\.\d+)?)(?![\w.]*\d)")
-_STRIP = [re.compile(p, re.S) for p in (r"```.*?```", r"\$\$.*?\$\$", r"\$[^$\n]*\$", r"`[^`\n]*`", r"\]\([^)]*\)",
+_STRIP = [re.compile(p, re.S) for p in (r"```.*?```", r"`[^`\n]*`", r"\]\([^)]*\)",
                                         r"<[^>]*>", r"\b\d{2}_[a-z_]+\b", r"https?://\S+")]
+#: LaTeX math, display first: a span is replaced by its stated values (``_math_values``).
+_MATH = re.compile(r"\$\$.*?\$\$|\$[^$\n]*\$", re.S)
+#: A stated value in math: a number right after ``=`` or ``\approx`` that is not a power's base
+#: or a term of a formula (``$t = 252$``, ``$\bar\alpha_{40} \approx 0.98$``; not ``$10^{-4}$``,
+#: ``$= 2x$``, ``$= 1 - \beta$``).
+_MATH_VALUE = re.compile(r"(?:=|\\approx)\s*(-?\d+(?:\.\d+)?)(?![\d.^{_]|\s*[\\a-zA-Z(^*/+-])")
 #: Words that mark a sentence as quoting the paper (or another publication): its numbers are exempt.
 PAPER_WORDS = re.compile(r"\b(paper|Table \d|Tables \d|et al\.|Eq\.|Eqs\.|section \d|Sec\.)", re.I)
 
@@ -198,10 +204,15 @@ def _output_text(notebook: dict) -> str:
     return "\n".join(parts)
 
 
-def _backed(token: str, value: float, known: list[float]) -> bool:
+def _backed(token: str, value: float, known: list[float], percent: bool = True) -> bool:
+    """Whether ``known`` holds ``value`` to the token's precision, or (``percent``: the token is a
+    percentage) holds it as a fraction."""
     decimals = len(token.split(".")[1]) if "." in token else 0
     tolerance = 0.5 * 10 ** -decimals + 1e-9
-    return any(abs(v - value) <= tolerance or abs(100 * v - value) <= tolerance for v in known)
+    return any(abs(v - value) <= tolerance or (percent and abs(100 * v - value) <= tolerance) for v in known)
+
+
+_PERCENT = re.compile(r"\s*(?:%|\\%|per ?cent\b)")
 
 
 #: A sentence ends at . ! or ? before a space, but not after an abbreviation ("Eq. 12", "et al. 2022").
@@ -223,34 +234,69 @@ def _sentences(text: str) -> list[str]:
     return [s for unit in units for s in _SENTENCE_END.split(unit) if s]
 
 
-def unbacked_numbers(notebook: dict, results_text: str = "") -> list[str]:
+def unbacked_numbers(notebook: dict, results_text: str = "", notebooks: dict[str, str] | None = None) -> list[str]:
     """Measured-looking numbers in the notebook's markdown that neither its outputs nor ``results_text``
     contain (to the number's own precision; a percentage may come from a fraction).
 
-    Checked: decimals and integers of three or more digits. Exempt: numbers in code spans or
-    LaTeX, in links, years, and any number in a sentence (or table row) that quotes the paper or
-    another publication (``PAPER_WORDS``). Method constants belong in code spans, e.g. `0.02`.
+    Checked: decimals and integers of three or more digits, in prose and the values that LaTeX
+    math states (a number right after ``=`` or ``\\approx``: ``$t = 252$``; a formula's symbols,
+    powers and terms are not values). A sentence naming another notebook ("notebook 08 found ...")
+    may be backed by that notebook's outputs, ``notebooks`` (two-digit number -> output text, from
+    ``output_texts``); its numbers are checked against them. Exempt: numbers in code spans, in
+    links, years, and any number in a sentence (or table row) that quotes the paper or another
+    publication (``PAPER_WORDS``). Method constants belong in code spans, e.g. `0.02`.
     The check is loose for short numbers: with the results files' thousands of values, almost
     any one- or two-decimal number below 10 is found somewhere; it catches drifted numbers with
     more digits and integers of three or more digits.
     """
     known = [v for _, v in _numbers(_output_text(notebook) + "\n" + results_text)]
+    notebooks = notebooks or {}
     problems = []
     for index, cell in enumerate(notebook.get("cells", [])):
-        if cell["cell_type"] != "markdown" or "answer" in _tags(cell):
+        if cell["cell_type"] != "markdown":
             continue
-        text = _source(cell)
+        text = _MATH.sub(_math_values, _source(cell))
         for pattern in _STRIP:
             text = pattern.sub(" ", text)
         for sentence in _sentences(text):
             if PAPER_WORDS.search(sentence):
                 continue
-            for token, value in _numbers(sentence):
+            backing = known + _cited_outputs(sentence, notebooks)
+            for match in _NUMBER.finditer(sentence):
+                token, value = match.group(1), float(match.group(1))
                 if "." not in token and (value < 100 or 1900 <= value <= 2100):
                     continue
-                if not _backed(token, value, known):
+                if not _backed(token, value, backing, bool(_PERCENT.match(sentence, match.end()))):
                     problems.append(f"cell {index}: {token} in {sentence.strip()[:90]!r}")
     return problems
+
+
+def _math_values(match: re.Match) -> str:
+    """A math span reduced to the values it states of a symbol (``_MATH_VALUE``: ``$t = 252$``,
+    ``$\\sqrt{1-\\bar\\alpha_{40}} \\approx 0.142$``), which are then checked like the prose's
+    numbers. A value computed from numbers on its left (``$7500/7509 \\approx 0.9988$``, digits in
+    subscripts not counted) is arithmetic the reader can redo, and drops out with the symbols."""
+    span, kept, start = match.group(0), [], 0
+    for value in _MATH_VALUE.finditer(span):
+        left = _SUBSCRIPT.sub("", span[start:value.start()])
+        left = re.split(r"=|\\approx|[,;:]|\\quad", left)[-1]
+        if not re.search(r"\d", left):
+            kept.append(value.group(1).lstrip("-"))
+        start = value.start()
+    return " " + " ".join(kept) + " "
+
+
+_SUBSCRIPT = re.compile(r"_\{[^}]*\}|_\d+")
+
+
+#: A sentence that reports another notebook's result: "notebook 08 found ...", "(notebook 07, section 7)".
+_CITED = re.compile(r"\b[Nn]otebooks? (\d{2})\b")
+
+
+def _cited_outputs(sentence: str, notebooks: dict[str, str]) -> list[float]:
+    """The numbers of the outputs of the notebooks a sentence names (``notebooks``: two-digit
+    number -> output text), which may back that sentence's numbers."""
+    return [v for number in _CITED.findall(sentence) for _, v in _numbers(notebooks.get(number, ""))]
 
 
 def _notebooks(src: Path) -> list[Path]:
@@ -303,3 +349,85 @@ def points_table(src: Path) -> dict[str, dict[str, float]]:
             "by_hand": sum(points(c) for c in cells if "answer" in _tags(c)),
         }
     return table
+
+
+def output_texts(src: Path) -> dict[str, str]:
+    """Two-digit notebook number -> the text of that notebook's outputs, for every notebook of ``src``
+    (what a sentence naming "notebook NN" is checked against)."""
+    return {path.name[:2]: _output_text(_read(path)) for path in _notebooks(src)}
+
+
+# ----------------------------------------------------------------------------------------------
+# The header's run time is the committed run's: measured from the cells' execution timestamps
+# ----------------------------------------------------------------------------------------------
+
+#: The header's stated full-mode run time: the first "about N s" (or "N min") after "**Run time".
+_RUN_TIME = re.compile(r"(\*\*Run time[^\n]*?(?:\n[^\n]*?)??about )(\d+(?:\.\d+)?)( s| min)\b")
+RUN_TIME_TOLERANCE = 0.25  # the header may be this far (relative) from the measured time
+
+
+def measured_run_time(notebook: dict) -> float | None:
+    """Seconds the committed run spent in the notebook's code cells: the sum over cells of
+    ``shell.execute_reply - iopub.execute_input``, from the timestamps nbclient records in each
+    cell's ``metadata.execution`` (``record_timing``, on by default in ``nbconvert --execute``).
+    None when no cell holds them. Kernel start-up is not included."""
+    from datetime import datetime
+
+    total, timed = 0.0, 0
+    for cell in notebook.get("cells", []):
+        stamps = cell.get("metadata", {}).get("execution", {})
+        if cell["cell_type"] == "code" and "iopub.execute_input" in stamps and "shell.execute_reply" in stamps:
+            start, end = (datetime.fromisoformat(stamps[key].replace("Z", "+00:00"))
+                          for key in ("iopub.execute_input", "shell.execute_reply"))
+            total, timed = total + (end - start).total_seconds(), timed + 1
+    return total if timed else None
+
+
+def stated_run_time(notebook: dict) -> float | None:
+    """Seconds the header states for the full-mode run (``_RUN_TIME``), None without a statement."""
+    cells = notebook.get("cells", [])
+    match = _RUN_TIME.search(_source(cells[0])) if cells else None
+    if match is None:
+        return None
+    return float(match.group(2)) * (60 if match.group(3) == " min" else 1)
+
+
+def run_time_problems(notebook: dict) -> list[str]:
+    """What is wrong with the header's run time against the committed run's (empty list = fine)."""
+    stated, measured = stated_run_time(notebook), measured_run_time(notebook)
+    if stated is None:
+        return ["the header states no run time ('**Run time:** about N s ...')"]
+    if measured is None:
+        return ["no cell holds execution timestamps (run it with nbconvert --execute)"]
+    if abs(stated - measured) > RUN_TIME_TOLERANCE * measured:
+        return [f"the header says about {stated:g} s, the committed run took {measured:.1f} s "
+                f"(more than {RUN_TIME_TOLERANCE:.0%} apart; python -m course runtimes --write)"]
+    return []
+
+
+def _rounded(seconds: float) -> str:
+    return f"{max(1, round(seconds))}" if seconds < 100 else f"{5 * round(seconds / 5)}"
+
+
+def with_measured_run_time(notebook: dict) -> dict:
+    """A copy of ``notebook`` whose header states the committed run's measured time."""
+    measured = measured_run_time(notebook)
+    copy = json.loads(json.dumps(notebook))
+    if measured is None or stated_run_time(copy) is None:
+        return copy
+    header = copy["cells"][0]
+    text = _RUN_TIME.sub(lambda m: f"{m.group(1)}{_rounded(measured)} s", _source(header), count=1)
+    header["source"] = text.splitlines(keepends=True)
+    return copy
+
+
+def write_run_times(src: Path) -> list[Path]:
+    """Rewrite the header's run time of every notebook of ``src`` from its measured time, in place;
+    the notebooks whose header changed."""
+    written = []
+    for path in _notebooks(src):
+        notebook = _read(path)
+        updated = with_measured_run_time(notebook)
+        if updated != notebook:
+            written.append(_write(path, updated))
+    return written

@@ -27,16 +27,9 @@ ID = re.compile(r"(?<!\w)[DB][1-9]\d?(?![\w(])")
 
 DATA_URI = re.compile(r"data:[\w/+.-]+;base64,[A-Za-z0-9+/=\s\\]+")
 
-#: Notebooks whose text still carries ids. The lessons of 05-09 are being rewritten; each entry
-#: is removed when its notebook is clean (the marks are strict, so a clean notebook left on this
-#: list fails until its entry goes).
-STILL_CARRYING_IDS = {
-    "05_training.ipynb",
-    "06_sampling_and_style_transfer.ipynb",
-    "07_fid_evaluation.ipynb",
-    "08_ablation.ipynb",
-    "09_projects.ipynb",
-}
+#: Notebooks whose text still carries ids; each entry is removed when its notebook is clean (the
+#: marks are strict, so a clean notebook left on this list fails until its entry goes).
+STILL_CARRYING_IDS: set[str] = set()
 
 
 def _source(cell: dict) -> str:

@@ -7,11 +7,13 @@ from pathlib import Path
 
 import pytest
 
-from course.notebooks import BEGIN, convention_problems, results_text, student_notebook, unbacked_numbers
+from course.notebooks import (BEGIN, convention_problems, measured_run_time, output_texts, results_text, run_time_problems,
+                              stated_run_time, student_notebook, unbacked_numbers, with_measured_run_time)
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("*.ipynb"))
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS_TEXT = functools.cache(lambda: results_text(ROOT))  # read once for all the notebooks and documents
+OUTPUT_TEXTS = functools.cache(lambda: output_texts(ROOT / "notebooks"))
 MACHINE_PATH = re.compile(r"/(work|tmp|root|home)/[A-Za-z]")
 
 
@@ -36,7 +38,77 @@ def test_notebook_convention_size_and_paths(path):
 def test_every_number_in_the_narration_is_backed_by_an_output_or_a_results_file(path):
     """Narration cannot drift: re-executing a notebook whose text quotes an old number fails here."""
     notebook = json.loads(path.read_text(encoding="utf-8"))
-    assert unbacked_numbers(notebook, RESULTS_TEXT()) == []
+    assert unbacked_numbers(notebook, RESULTS_TEXT(), OUTPUT_TEXTS()) == []
+
+
+def _markdown(text: str, tags: tuple[str, ...] = ()) -> dict:
+    return {"cell_type": "markdown", "metadata": {"tags": list(tags)}, "source": text}
+
+
+def _printing(text: str, **execution: str) -> dict:
+    return {"cell_type": "code", "metadata": {"execution": execution} if execution else {}, "source": "",
+            "outputs": [{"output_type": "stream", "name": "stdout", "text": text}]}
+
+
+def test_the_numbers_check_reads_the_values_that_math_states():
+    notebook = {"cells": [_printing("alpha_bar < 0.5 from t = 259; noise std 0.142\n"),
+                          _markdown("The crossing is at $t = 252$, the noise $\\sqrt{1-\\bar\\alpha_{40}} \\approx 0.142$.")]}
+    assert [p.split(": ")[1].split()[0] for p in unbacked_numbers(notebook)] == ["252"]
+    notebook["cells"][1]["source"] = "The crossing is at $t = 259$."
+    assert unbacked_numbers(notebook) == []
+
+
+@pytest.mark.parametrize("formula", [
+    "$\\beta_1 = 10^{-4}$", "$T = 1000 - t$", "$x_0 = 2.5x$", "$7500/7509 \\approx 0.9988$",
+    "$n \\ge (10d - 1)/(1 - d)$", "$\\sigma = 0.5 \\times s$", "$$\\bar\\alpha_T = \\prod_{s=1}^{1000} (1 - \\beta_s)$$"])
+def test_the_numbers_check_leaves_formula_constants_and_arithmetic_in_math_alone(formula):
+    assert unbacked_numbers({"cells": [_printing("nothing\n"), _markdown(f"Here {formula} holds.")]}) == []
+
+
+def test_a_percentage_may_come_from_a_fraction_but_a_plain_number_may_not():
+    notebook = {"cells": [_printing("share 0.452, ratio 2.52\n"), _markdown("About 45.2% of them, at step 252.")]}
+    assert [p.split(": ")[1].split()[0] for p in unbacked_numbers(notebook)] == ["252"]
+
+
+def test_a_sentence_about_another_notebook_is_checked_against_that_notebooks_outputs():
+    notebook = {"cells": [_printing("FID 3.42\n"), _markdown("Notebook 07 measured an FID of 1.67 for it.")]}
+    assert len(unbacked_numbers(notebook, "", {"07": "FID 3.42 [2.01, 5.10]\n"})) == 1
+    assert unbacked_numbers(notebook, "", {"07": "FID 1.67 [1.01, 2.10]\n"}) == []
+    assert len(unbacked_numbers(notebook, "", {"08": "FID 1.67\n"})) == 1  # another notebook's output does not back it
+
+
+def test_the_notebooks_outputs_are_read_by_number():
+    texts = OUTPUT_TEXTS()
+    assert sorted(texts) == [p.name[:2] for p in NOTEBOOKS]
+    assert "reproduce" in texts["08"]
+
+
+def _timed_notebook(header: str, *seconds: float) -> dict:
+    cells, clock = [_markdown(header)], 0.0
+    for duration in seconds:
+        start, clock = clock, clock + duration
+        stamp = lambda t: f"2026-01-01T00:{int(t // 60):02d}:{t % 60:09.6f}Z"
+        cells.append(_printing("x\n", **{"iopub.execute_input": stamp(start), "shell.execute_reply": stamp(clock)}))
+    return {"cells": cells}
+
+
+def test_the_measured_run_time_is_the_sum_of_the_cells_execution_times():
+    notebook = _timed_notebook("# 0\n**Run time:** about 25 s in full mode, about 10 s with `SMLIB_FAST=1`.", 12.5, 20.0, 7.5)
+    assert measured_run_time(notebook) == pytest.approx(40.0)
+    assert stated_run_time(notebook) == 25
+    assert run_time_problems(notebook) and "40.0 s" in run_time_problems(notebook)[0]
+    fixed = with_measured_run_time(notebook)
+    assert stated_run_time(fixed) == 40 and "about 10 s with" in fixed["cells"][0]["source"]
+    assert run_time_problems(fixed) == []
+    assert measured_run_time({"cells": [_printing("x\n")]}) is None
+    assert stated_run_time(_timed_notebook("# 0\n**Run time:** about 2 min.", 1.0)) == 120
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_the_headers_run_time_is_the_committed_runs_within_a_quarter(path):
+    """The header's "about N s" is within 25% of the time the committed run's cells took
+    (``python -m course runtimes notebooks/ --write`` rewrites it after a run)."""
+    assert run_time_problems(json.loads(path.read_text(encoding="utf-8"))) == []
 
 
 @pytest.mark.parametrize("document", ["README.md", "docs/results.md"])
