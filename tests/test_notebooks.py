@@ -98,7 +98,7 @@ def test_the_measured_run_time_is_the_sum_of_the_cells_execution_times():
     assert stated_run_time(notebook) == 25
     assert run_time_problems(notebook) and "40.0 s" in run_time_problems(notebook)[0]
     fixed = with_measured_run_time(notebook)
-    assert stated_run_time(fixed) == 40 and "about 10 s with" in fixed["cells"][0]["source"]
+    assert stated_run_time(fixed) == 40 and "about 10 s with" in "".join(fixed["cells"][0]["source"])
     assert run_time_problems(fixed) == []
     assert measured_run_time({"cells": [_printing("x\n")]}) is None
     assert stated_run_time(_timed_notebook("# 0\n**Run time:** about 2 min.", 1.0)) == 120
