@@ -35,6 +35,16 @@ LEFT_COLOR, RIGHT_COLOR, CONTACT_COLOR = "#c0392b", "#2b4c7e", "#f39c12"
 PATH_COLOR, FLOOR_LIGHT, FLOOR_DARK = "#7f8c8d", "#f4f6f7", "#dde3e8"
 # matplotlib >= 3.10 can hide what falls outside the view box (3-D axes do not clip otherwise).
 _CLIP = {"axlim_clip": True} if tuple(int(v) for v in matplotlib.__version__.split(".")[:2]) >= (3, 10) else {}
+#: The smallest text height, in pixels, of any figure here at the dpi it is drawn at (legible at 100% zoom).
+MIN_TEXT_PIXELS = 10
+TITLE_POINTS = 10.0
+ARCHITECTURE_DPI = 90  # plot_architecture's 8 pt box text is 10 px at this dpi
+
+
+def text_points(fig: Figure, points: float = TITLE_POINTS) -> float:
+    """A font size (pt) of at least ``points`` that is ``MIN_TEXT_PIXELS`` or more high at ``fig``'s dpi
+    (a 10 pt label is 10 px at 72 dpi but 5.6 px at 40 dpi, where it becomes 18 pt)."""
+    return max(points, MIN_TEXT_PIXELS * 72 / fig.dpi)
 
 
 # ------------------------------------------------------------------------------ clip inputs
@@ -97,11 +107,11 @@ class _Scene:
             middle, half = centre, np.full(2, 0.6 * self.height)
         return middle - half, middle + half
 
-    def apply(self, ax, centre: np.ndarray | None = None) -> None:
+    def apply(self, ax, centre: np.ndarray | None = None, zoom: float = 1.25) -> None:
         low, high = self.window(centre)
         top = self.floor + 1.1 * self.height
         ax.set_xlim(low[0], high[0]), ax.set_ylim(low[1], high[1]), ax.set_zlim(self.floor, top)
-        ax.set_box_aspect((high[0] - low[0], high[1] - low[1], top - self.floor), zoom=1.25)
+        ax.set_box_aspect((high[0] - low[0], high[1] - low[1], top - self.floor), zoom=zoom)
 
     def draw_floor(self, ax, follow: bool) -> None:
         """A checkerboard floor under the whole path (tiles outside the view are hidden), so motion shows."""
@@ -132,7 +142,7 @@ def _prepare_axes(ax, scene: _Scene, title: str | None, floor: bool, follow: boo
         scene.draw_floor(ax, follow)
     scene.apply(ax, scene.root[0] if follow else None)
     if title:
-        ax.set_title(title, fontsize=9, pad=0)
+        ax.set_title(title, fontsize=text_points(ax.figure), pad=0)
 
 
 # ------------------------------------------------------------------------------ drawing
@@ -285,9 +295,11 @@ def animate_grid(
     fig.subplots_adjust(left=left, right=1, bottom=0, top=top, wspace=0, hspace=0.05)
     if labelled:
         for col, label in enumerate(column_labels or []):
-            fig.text(left + (col + 0.5) * (1 - left) / ncols, 0.985, label, ha="center", va="top", fontsize=10)
+            fig.text(left + (col + 0.5) * (1 - left) / ncols, 0.985, label, ha="center", va="top",
+                     fontsize=text_points(fig))
         for row, label in enumerate(row_labels or []):
-            fig.text(0.005, top - (row + 0.5) * top / nrows, label, ha="left", va="center", rotation=90, fontsize=10)
+            fig.text(0.005, top - (row + 0.5) * top / nrows, label, ha="left", va="center", rotation=90,
+                     fontsize=text_points(fig))
     frames = range(0, max(len(p) for p in panels), max(1, stride))
 
     def update(frame: int) -> list:
@@ -354,6 +366,25 @@ def save_mp4(anim: FuncAnimation, path: str | Path, fps: float | None = None, dp
 
 
 # ------------------------------------------------------------------------------ static figures
+def _spread_apart(positions: np.ndarray, frames: np.ndarray, gap: float = 0.1) -> np.ndarray:
+    """The poses ``positions[frames]`` ``[n, J, 3]`` (world, Y-up), each shifted along the clip's
+    direction of travel (x where it barely travels) just enough that its body starts ``gap`` body
+    heights after the previous one ends: a filmstrip in which no two poses overlap. Poses already
+    that far apart keep their place."""
+    poses = np.asarray(positions, dtype=np.float64)[frames]
+    travel = poses[-1, 0, [0, 2]] - poses[0, 0, [0, 2]]
+    height = max(float(np.ptp(poses[..., 1])), 1e-6)
+    direction = travel / np.linalg.norm(travel) if np.linalg.norm(travel) > 1e-6 else np.array([1.0, 0.0])
+    along = poses[..., [0, 2]] @ direction  # [n, J]: each joint's coordinate along the travel
+    shifts, end = np.zeros(len(poses)), -np.inf
+    for i in range(len(poses)):  # a handful of poses, not frames of a clip
+        shifts[i] = max(0.0, end + gap * height - along[i].min())
+        end = along[i].max() + shifts[i]
+    offsets = np.zeros((len(poses), 1, 3))
+    offsets[:, 0, [0, 2]] = shifts[:, None] * direction
+    return poses + offsets
+
+
 def filmstrip(
     clip: Any,
     n_frames: int = 6,
@@ -366,23 +397,28 @@ def filmstrip(
 ) -> Figure:
     """A static figure of ``n_frames`` evenly spaced poses of one clip, for papers and READMEs.
 
-    ``overlay=True`` draws them in one scene along the root path, seen from the side and
-    coloured from early (dark) to late (light); otherwise each pose gets its own panel in a row.
+    ``overlay=True`` draws them in one scene seen from the side, coloured from early (dark) to
+    late (light), each moved along the direction of travel just enough not to overlap the one
+    before (``_spread_apart``: a slow walk's poses would otherwise stand on each other; the
+    spacing is for reading, not the clip's true stride, so no root path is drawn); otherwise each
+    pose gets its own panel in a row. The title is 10 pt, at least 10 px at the default ``dpi``.
     """
     positions, parents = clip_positions(clip)
     frames = np.linspace(0, len(positions) - 1, max(1, n_frames)).round().astype(int)
     colors = plt.get_cmap(cmap)(np.linspace(0.05, 0.85, len(frames)))
-    scene = _Scene(positions)
     if overlay:
+        poses = _spread_apart(positions, frames)
+        scene = _Scene(poses)
         fig = plt.figure(figsize=(2.4 * size, size), dpi=dpi)
         ax = fig.add_subplot(projection="3d")
         _prepare_axes(ax, scene, title, True, False)
-        plot_root_path(ax, positions)
-        for frame, color in zip(frames, colors):
-            plot_pose(ax, positions[frame], parents, color=color)
+        scene.apply(ax, zoom=1.0)  # a wide row of poses: fit it whole into the (square) 3-D view
+        for pose, color in zip(poses, colors):
+            plot_pose(ax, pose, parents, color=color)
         ax.view_init(elev=12, azim=scene.side_azimuth())
         fig.subplots_adjust(left=0, right=1, bottom=0, top=1)
         return fig
+    scene = _Scene(positions)
     fig = plt.figure(figsize=(size * len(frames), size), dpi=dpi)
     for i, frame in enumerate(frames):
         ax = fig.add_subplot(1, len(frames), i + 1, projection="3d")
@@ -390,7 +426,7 @@ def filmstrip(
         scene.apply(ax, scene.root[frame])
         plot_pose(ax, positions[frame], parents)
     if title:
-        fig.suptitle(title)
+        fig.suptitle(title, fontsize=text_points(fig))
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.85 if title else 0.92, wspace=0)
     return fig
 
@@ -419,7 +455,7 @@ def plot_architecture(cfg: Any, ax: Any = None) -> Figure:
     from smlib.models import Denoiser, count_parameters
 
     if ax is None:
-        fig, ax = plt.subplots(figsize=(15, 6.6))
+        fig, ax = plt.subplots(figsize=(15, 6.6), dpi=ARCHITECTURE_DPI)
         fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=0.95)
     fig = ax.figure
     levels = len(cfg.width_mult)
@@ -432,9 +468,9 @@ def plot_architecture(cfg: Any, ax: Any = None) -> Figure:
     def box(x: float, y: float, text: str, kind: str, w: float = 2.2, h: float = 0.72, film: bool = False) -> None:
         ax.add_patch(FancyBboxPatch((x - w / 2, y - h / 2), w, h, boxstyle="round,pad=0.03",
                                     fc=_ARCH_COLORS[kind], ec="0.35", lw=0.8))
-        ax.text(x, y, text, ha="center", va="center", fontsize=7.5)
+        ax.text(x, y, text, ha="center", va="center", fontsize=8)
         if film:
-            ax.text(x - w / 2, y - h / 2 - 0.06, "FiLM", ha="left", va="top", fontsize=6.5, color=gold,
+            ax.text(x - w / 2, y - h / 2 - 0.06, "FiLM", ha="left", va="top", fontsize=8, color=gold,
                     fontweight="bold")
 
     def arrow(a: tuple[float, float], b: tuple[float, float], color: str = "0.3", style: str = "-",
@@ -442,7 +478,7 @@ def plot_architecture(cfg: Any, ax: Any = None) -> Figure:
         ax.annotate("", xy=b, xytext=a, arrowprops=dict(arrowstyle="->", color=color, lw=lw, ls=style,
                                                         shrinkA=0, shrinkB=0))
         if label:
-            ax.text((a[0] + b[0]) / 2, (a[1] + b[1]) / 2, label, fontsize=7, color=color,
+            ax.text((a[0] + b[0]) / 2, (a[1] + b[1]) / 2, label, fontsize=8, color=color,
                     **{"ha": "center", "va": "bottom", **text})
 
     def line(points: list[tuple[float, float]], color: str, style: str = "-") -> None:
@@ -515,7 +551,7 @@ def plot_architecture(cfg: Any, ax: Any = None) -> Figure:
         line([(0.9, top + 0.36), (0.9, skip_y), (out_x, skip_y)], "0.45", "-.")
         arrow((out_x, skip_y), (out_x, top + 0.36), color="0.45", style="-.")
         ax.text(mid_x, skip_y + 0.08, "c_skip x_t: the input goes straight to the estimate (EDM preconditioning)",
-                fontsize=7, color="0.35", ha="center", va="bottom")
+                fontsize=8, color="0.35", ha="center", va="bottom")
 
     # the other heads
     if cfg.multitask:
@@ -547,7 +583,7 @@ def plot_architecture(cfg: Any, ax: Any = None) -> Figure:
         taps_y = top + 1.05 + 0.22
         line([(cond_x - 1.6, cond_y), (-0.3, cond_y), (-0.3, taps_y), (mid_x - 3.6, taps_y)], gold, ":")
         arrow((mid_x - 3.6, taps_y), (mid_x - 3.0, taps_y), color=gold, style=":")
-        ax.text(-0.25, (cond_y + top) / 2, "cond -> the filter's taps", rotation=90, fontsize=7, color=gold,
+        ax.text(-0.25, (cond_y + top) / 2, "cond -> the filter's taps", rotation=90, fontsize=8, color=gold,
                 ha="left", va="center")
 
     try:

@@ -171,3 +171,25 @@ def test_the_paper_maps_notebook_sections_exist():
         sections = _sections(path)
         for number in filter(None, numbers):
             assert number in sections, f"docs/paper_map.md: {path.name} has no section {number}"
+
+
+_FIGURE_DPI = re.compile(r"""rcParams\[["']figure\.dpi["']\]\s*=\s*(\d+(?:\.\d+)?)""")
+_FONT = re.compile(r"\b(?:fontsize|labelsize)=(\d+(?:\.\d+)?)\b|rcParams\[[\"'](?:font\.size|[a-z]+\.labelsize)[\"']\]\s*=\s*(\d+(?:\.\d+)?)")
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_every_font_size_a_notebook_sets_is_at_least_10_px_at_its_figure_dpi(path):
+    """A label is legible at 100% zoom: size in pt x dpi / 72 >= 10 px, at the dpi the setup cell
+    gives the inline figures (``rcParams["figure.dpi"]``, else matplotlib's 100) and at any
+    ``dpi=`` the cell passes. Labels drawn by smlib.plotting are tested in tests/test_plotting.py."""
+    sources = ["".join(c["source"]) for c in json.loads(path.read_text(encoding="utf-8"))["cells"]
+               if c["cell_type"] == "code"]
+    dpis = [float(d) for s in sources for d in _FIGURE_DPI.findall(s)] or [100.0]
+    small = []
+    for index, source in enumerate(sources):
+        cell_dpis = [float(d) for d in re.findall(r"\bdpi=(\d+)", source)] + dpis
+        for match in _FONT.finditer(source):
+            points = float(match.group(1) or match.group(2))
+            if points * min(cell_dpis) / 72 < 10:
+                small.append(f"code cell {index}: {match.group(0)} is {points * min(cell_dpis) / 72:.1f} px")
+    assert not small, small

@@ -129,7 +129,7 @@ def test_jshtml_and_filmstrip(clip):
     html = to_jshtml(animate(clip[:3], size=1.5, dpi=40))
     assert "<script" in getattr(html, "data", html)
     fig = filmstrip(clip, n_frames=4)
-    assert len(fig.axes) == 1 and len(fig.axes[0].lines) == 4 + 1  # 4 one-colour poses + the root path
+    assert len(fig.axes) == 1 and len(fig.axes[0].lines) == 4  # 4 one-colour poses, spread apart: no root path
     fig_row = filmstrip(clip, n_frames=3, overlay=False)
     assert len(fig_row.axes) == 3
     plt.close("all")
@@ -161,3 +161,50 @@ def test_plot_architecture_draws_every_path_of_the_config():
     for absent in ("root head", "contact head", "taps", "c_in", "c_skip"):
         assert absent not in drawn, absent
     plt.close("all")
+
+
+def _smallest_text_pixels(fig) -> float:
+    """The height in pixels (font size in pt x dpi / 72) of the smallest visible text of ``fig``."""
+    import matplotlib.text
+
+    sizes = [t.get_fontsize() for t in fig.findobj(matplotlib.text.Text) if t.get_visible() and t.get_text().strip()]
+    assert sizes, "the figure has no text"
+    return min(sizes) * fig.dpi / 72
+
+
+@pytest.mark.parametrize("dpi", [40, 72, 100])
+def test_every_text_of_the_clip_figures_is_at_least_10_px_at_their_dpi(clip, dpi):
+    from smlib.plotting import MIN_TEXT_PIXELS
+
+    figures = [filmstrip(clip, n_frames=3, title="a walk", dpi=dpi),
+               filmstrip(clip, n_frames=3, title="a walk", overlay=False, dpi=dpi)]
+    for labels in ({"titles": ["a", "b"]}, {"column_labels": ["neutral", "proud"], "row_labels": ["walk"]}):
+        anim = animate_grid([clip[:2], clip[:2]], ncols=2, size=1.4, dpi=dpi, **labels)
+        figures.append(anim._fig)
+        anim._draw_was_started = True  # never drawn: no warning when it is collected
+    for fig in figures:
+        assert _smallest_text_pixels(fig) >= MIN_TEXT_PIXELS
+    plt.close("all")
+
+
+def test_every_text_of_the_architecture_diagram_is_at_least_10_px():
+    from smlib.plotting import MIN_TEXT_PIXELS, plot_architecture
+    from smlib.recipe import TrainConfig
+
+    fig = plot_architecture(TrainConfig.preset("cpu").model)
+    assert _smallest_text_pixels(fig) >= MIN_TEXT_PIXELS
+    plt.close(fig)
+
+
+def test_filmstrip_poses_stand_apart_even_when_the_clip_barely_moves(clip):
+    from smlib.plotting import _spread_apart
+
+    positions, _ = clip_positions(clip)
+    standing = np.repeat(positions[:1], 6, axis=0)  # one pose held: every copy would stand on the first
+    poses = _spread_apart(standing, np.arange(0, 6, 2))
+    along = poses[..., 0]  # no travel: spread along x
+    assert np.all(along[1:].min(1) > along[:-1].max(1))
+    assert np.allclose(poses[..., 1], standing[[0, 2, 4], :, 1])  # heights unchanged
+    far = positions.copy()
+    far[:, :, 0] += np.arange(len(far))[:, None] * 100.0  # strides far longer than a body
+    assert np.allclose(_spread_apart(far, np.array([0, 5, 11])), far[[0, 5, 11]])  # already apart: unmoved
