@@ -235,12 +235,14 @@ def _sentences(text: str) -> list[str]:
 
 
 def unbacked_numbers(notebook: dict, results_text: str = "", notebooks: dict[str, str] | None = None) -> list[str]:
-    """Measured-looking numbers in the notebook's markdown that neither its outputs nor ``results_text``
-    contain (to the number's own precision; a percentage may come from a fraction).
+    """Measured-looking numbers in the notebook's markdown (answers included: they come back to the
+    student as feedback) that neither its outputs nor ``results_text`` contain, to the number's own
+    precision; a percentage ("45%") may come from a fraction (0.452), a plain number may not.
 
     Checked: decimals and integers of three or more digits, in prose and the values that LaTeX
-    math states (a number right after ``=`` or ``\\approx``: ``$t = 252$``; a formula's symbols,
-    powers and terms are not values). A sentence naming another notebook ("notebook 08 found ...")
+    math states (``_math_values``: a number right after ``=`` or ``\\approx`` whose left side is a
+    symbol, ``$t = 252$``; a formula's powers and terms, and arithmetic on numbers the reader can
+    redo, ``$7500/7509 \\approx 0.9988$``, are not values). A sentence naming another notebook ("notebook 08 found ...")
     may be backed by that notebook's outputs, ``notebooks`` (two-digit number -> output text, from
     ``output_texts``); its numbers are checked against them. Exempt: numbers in code spans, in
     links, years, and any number in a sentence (or table row) that quotes the paper or another
