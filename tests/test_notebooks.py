@@ -193,3 +193,15 @@ def test_every_font_size_a_notebook_sets_is_at_least_10_px_at_its_figure_dpi(pat
             if points * min(cell_dpis) / 72 < 10:
                 small.append(f"code cell {index}: {match.group(0)} is {points * min(cell_dpis) / 72:.1f} px")
     assert not small, small
+
+
+def test_the_runtimes_command_lists_and_rewrites_a_stale_header(tmp_path, capsys):
+    from course.__main__ import main
+
+    path = tmp_path / "00_x.ipynb"
+    path.write_text(json.dumps(_timed_notebook("# 0\n**Run time:** about 90 s in full mode.", 20.0, 10.0)))
+    assert main(["runtimes", str(tmp_path)]) == 1
+    assert "about 90 s" in capsys.readouterr().out
+    assert main(["runtimes", str(tmp_path), "--write"]) == 0
+    assert stated_run_time(json.loads(path.read_text())) == 30
+    assert main(["runtimes", str(tmp_path)]) == 0
