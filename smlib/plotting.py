@@ -290,8 +290,10 @@ def animate_grid(
         ax = fig.add_subplot(nrows, ncols, i + 1, projection="3d")
         panels.append(_Panel(ax, clip, None if titles is None else titles[i], floor, root_path, follow, linewidth))
     labelled = row_labels is not None or column_labels is not None
-    left = 0.06 if row_labels is not None else 0
-    top = 0.95 if titles or column_labels is not None else 1
+    line = 1.5 * text_points(fig) / 72  # inches per line of label text, with its spacing
+    lines = max([1] + [str(t).count("\n") + 1 for t in titles or []]) if titles or column_labels is not None else 0
+    left = line / (size * ncols) if row_labels is not None else 0
+    top = 1 - lines * line / (size * nrows)
     fig.subplots_adjust(left=left, right=1, bottom=0, top=top, wspace=0, hspace=0.05)
     if labelled:
         for col, label in enumerate(column_labels or []):
