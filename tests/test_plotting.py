@@ -208,3 +208,21 @@ def test_filmstrip_poses_stand_apart_even_when_the_clip_barely_moves(clip):
     far = positions.copy()
     far[:, :, 0] += np.arange(len(far))[:, None] * 100.0  # strides far longer than a body
     assert np.allclose(_spread_apart(far, np.array([0, 5, 11])), far[[0, 5, 11]])  # already apart: unmoved
+
+
+@pytest.mark.parametrize("dpi", [40, 72])
+def test_animate_grid_labels_fit_the_figure_and_do_not_overlap(clip, dpi):
+    import matplotlib.text
+
+    for labels in ({"titles": ["source: neutral", "old\nt0 = 0.5", "proud\nt0 = 0.5"]},
+                   {"column_labels": ["neutral", "proud", "strutting"], "row_labels": ["walk"]}):
+        anim = animate_grid([clip[:2]] * 3, ncols=3, size=2.3, dpi=dpi, **labels)  # 92 px panels at 40 dpi
+        fig = anim._fig
+        fig.canvas.draw()
+        anim._draw_was_started = True
+        boxes = [t.get_window_extent() for t in fig.findobj(matplotlib.text.Text) if t.get_visible() and t.get_text()]
+        assert len(boxes) == 3 + ("row_labels" in labels)
+        for i, box in enumerate(boxes):
+            assert box.x0 >= -1 and box.y0 >= -1 and box.x1 <= fig.bbox.x1 + 1 and box.y1 <= fig.bbox.y1 + 1, box
+            assert not any(box.overlaps(other) for other in boxes[i + 1:]), labels
+        plt.close(fig)
