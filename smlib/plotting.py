@@ -35,9 +35,8 @@ LEFT_COLOR, RIGHT_COLOR, CONTACT_COLOR = "#c0392b", "#2b4c7e", "#f39c12"
 PATH_COLOR, FLOOR_LIGHT, FLOOR_DARK = "#7f8c8d", "#f4f6f7", "#dde3e8"
 # matplotlib >= 3.10 can hide what falls outside the view box (3-D axes do not clip otherwise).
 _CLIP = {"axlim_clip": True} if tuple(int(v) for v in matplotlib.__version__.split(".")[:2]) >= (3, 10) else {}
-#: The smallest text height, in pixels, of any figure here at the dpi it is drawn at (legible at 100% zoom).
-MIN_TEXT_PIXELS = 10
-TITLE_POINTS = 10.0
+#: The smallest text height (px) of any figure here at the dpi it is drawn at, and the titles' size (pt).
+MIN_TEXT_PIXELS, TITLE_POINTS = 10, 10.0
 ARCHITECTURE_DPI = 90  # plot_architecture's 8 pt box text is 10 px at this dpi
 
 
@@ -290,18 +289,17 @@ def animate_grid(
         ax = fig.add_subplot(nrows, ncols, i + 1, projection="3d")
         panels.append(_Panel(ax, clip, None if titles is None else titles[i], floor, root_path, follow, linewidth))
     labelled = row_labels is not None or column_labels is not None
-    line = 1.5 * text_points(fig) / 72  # inches per line of label text, with its spacing
+    points = text_points(fig)
+    line = 1.5 * points / 72  # inches per line of label text, with its spacing
     lines = max([1] + [str(t).count("\n") + 1 for t in titles or []]) if titles or column_labels is not None else 0
     left = line / (size * ncols) if row_labels is not None else 0
     top = 1 - lines * line / (size * nrows)
     fig.subplots_adjust(left=left, right=1, bottom=0, top=top, wspace=0, hspace=0.05)
     if labelled:
         for col, label in enumerate(column_labels or []):
-            fig.text(left + (col + 0.5) * (1 - left) / ncols, 0.985, label, ha="center", va="top",
-                     fontsize=text_points(fig))
+            fig.text(left + (col + 0.5) * (1 - left) / ncols, 0.985, label, ha="center", va="top", fontsize=points)
         for row, label in enumerate(row_labels or []):
-            fig.text(0.005, top - (row + 0.5) * top / nrows, label, ha="left", va="center", rotation=90,
-                     fontsize=text_points(fig))
+            fig.text(0.005, top - (row + 0.5) * top / nrows, label, ha="left", va="center", rotation=90, fontsize=points)
     frames = range(0, max(len(p) for p in panels), max(1, stride))
 
     def update(frame: int) -> list:
@@ -369,10 +367,9 @@ def save_mp4(anim: FuncAnimation, path: str | Path, fps: float | None = None, dp
 
 # ------------------------------------------------------------------------------ static figures
 def _spread_apart(positions: np.ndarray, frames: np.ndarray, gap: float = 0.1) -> np.ndarray:
-    """The poses ``positions[frames]`` ``[n, J, 3]`` (world, Y-up), each shifted along the clip's
-    direction of travel (x where it barely travels) just enough that its body starts ``gap`` body
-    heights after the previous one ends: a filmstrip in which no two poses overlap. Poses already
-    that far apart keep their place."""
+    """The poses ``positions[frames]`` ``[n, J, 3]`` (world, Y-up), each shifted along the direction of
+    travel (x if there is none) just enough to start ``gap`` body heights after the previous pose
+    ends, so that no two overlap; poses already that far apart keep their place."""
     poses = np.asarray(positions, dtype=np.float64)[frames]
     travel = poses[-1, 0, [0, 2]] - poses[0, 0, [0, 2]]
     height = max(float(np.ptp(poses[..., 1])), 1e-6)
@@ -399,11 +396,10 @@ def filmstrip(
 ) -> Figure:
     """A static figure of ``n_frames`` evenly spaced poses of one clip, for papers and READMEs.
 
-    ``overlay=True`` draws them in one scene seen from the side, coloured from early (dark) to
-    late (light), each moved along the direction of travel just enough not to overlap the one
-    before (``_spread_apart``: a slow walk's poses would otherwise stand on each other; the
-    spacing is for reading, not the clip's true stride, so no root path is drawn); otherwise each
-    pose gets its own panel in a row. The title is 10 pt, at least 10 px at the default ``dpi``.
+    ``overlay=True`` draws them in one scene seen from the side, coloured from early (dark) to late
+    (light), each moved along the travel just enough not to overlap the one before (``_spread_apart``;
+    the spacing is for reading, not the true stride, so no root path is drawn); otherwise each pose
+    gets its own panel in a row. Titles are at least ``MIN_TEXT_PIXELS`` high at any ``dpi``.
     """
     positions, parents = clip_positions(clip)
     frames = np.linspace(0, len(positions) - 1, max(1, n_frames)).round().astype(int)
