@@ -184,7 +184,8 @@ _MATH = re.compile(r"\$\$.*?\$\$|\$[^$\n]*\$", re.S)
 #: ``$= 2x$``, ``$= 1 - \beta$``).
 _MATH_VALUE = re.compile(r"(?:=|\\approx)\s*(-?\d+(?:\.\d+)?)(?![\d.^{_]|\s*[\\a-zA-Z(^*/+-])")
 #: Words that mark a sentence as quoting the paper (or another publication): its numbers are exempt.
-PAPER_WORDS = re.compile(r"\b(paper|Table \d|Tables \d|et al\.|Eq\.|Eqs\.|section \d|Sec\.)", re.I)
+#: "section N" alone is not one of them: this course's own sections are cited that way.
+PAPER_WORDS = re.compile(r"\b(paper|Table \d|Tables \d|et al\.|Eq\.|Eqs\.|Sec\.)", re.I)
 
 
 def _numbers(text: str) -> list[tuple[str, float]]:

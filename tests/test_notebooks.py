@@ -205,3 +205,10 @@ def test_the_runtimes_command_lists_and_rewrites_a_stale_header(tmp_path, capsys
     assert main(["runtimes", str(tmp_path), "--write"]) == 0
     assert stated_run_time(json.loads(path.read_text())) == 30
     assert main(["runtimes", str(tmp_path)]) == 0
+
+
+def test_a_sentence_citing_a_section_of_the_course_is_still_checked():
+    notebook = {"cells": [_printing("jitter 58.9\n"), _markdown("Its jitter is 61.2 (notebook 06, section 2).")]}
+    assert len(unbacked_numbers(notebook)) == 1
+    notebook["cells"][1]["source"] = "The paper's section 4.1 reports 61.2."
+    assert unbacked_numbers(notebook) == []
