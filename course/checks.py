@@ -125,9 +125,13 @@ def expect(condition: bool, message: str) -> None:
         raise ExerciseError(message)
 
 
-def _run(student: Callable[..., Any], switched_off: tuple[str, ...], *args: Any, **kwargs: Any) -> Any:
+def run_answer(student: Callable[..., Any], switched_off: tuple[str, ...], *args: Any, **kwargs: Any) -> Any:
+    """``student(*args, **kwargs)`` with the library functions named in ``switched_off`` switched off."""
     with unavailable(*switched_off):
         return student(*args, **kwargs)
+
+
+_run = run_answer
 
 
 # ----------------------------------------------------------------------------------------------
