@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import contextlib
 import importlib
-import sys
+import inspect
+import types
 from typing import Any, Callable, Iterator
 
 import numpy as np
@@ -26,7 +27,17 @@ import torch
 
 
 class ExerciseError(AssertionError):
-    """An answer that is not right yet; the message says what was expected."""
+    """An answer that is not right yet; the one-line message says what is wrong and how to look.
+
+    In a notebook (IPython) it is shown as that line alone, without a traceback: the check's own
+    lines are not the student's business, and the expected values are not printed.
+    """
+
+    def __init__(self, message: str):
+        super().__init__(" ".join(str(message).split()))  # one line, however the message was wrapped
+
+    def _render_traceback_(self) -> list[str]:
+        return [f"{type(self).__name__}: {self}"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -34,62 +45,91 @@ class ExerciseError(AssertionError):
 # ----------------------------------------------------------------------------------------------
 
 
-def _resolve(dotted: str) -> tuple[Any, str, Any]:
-    """``"smlib.diffusion.Diffusion.q_sample"`` -> (the owner object, the attribute name, the value)."""
+def _resolve(dotted: str) -> Any:
+    """``"smlib.diffusion.Diffusion.q_sample"`` -> the object stored there, as stored (a classmethod,
+    staticmethod or property is returned undecorated by ``getattr``: it is looked up statically)."""
     parts = dotted.split(".")
     for split in range(len(parts) - 1, 0, -1):
         try:
             owner: Any = importlib.import_module(".".join(parts[:split]))
         except ModuleNotFoundError:
             continue
-        for name in parts[split:-1]:
-            owner = getattr(owner, name)
-        return owner, parts[-1], getattr(owner, parts[-1])
-    raise ExerciseError(f"unavailable({dotted!r}): no such module attribute")
+        try:
+            for name in parts[split:-1]:
+                owner = getattr(owner, name)
+            return inspect.getattr_static(owner, parts[-1])
+        except AttributeError:
+            break
+    raise ExerciseError(f"unavailable({dotted!r}): no such smlib function, method or class")
 
 
-def _stub(dotted: str) -> Callable[..., Any]:
-    def switched_off(*args: Any, **kwargs: Any) -> Any:
-        raise ExerciseError(f"write this one yourself: {dotted} is switched off while this check runs")
+def _functions(dotted: str, value: Any) -> list[types.FunctionType]:
+    """The Python functions whose code runs when ``value`` is called: a function (and whatever it
+    wraps), the accessors of a property, the function of a classmethod or staticmethod, and for a
+    class its own ``__init__``, ``__call__`` and ``forward``."""
+    if isinstance(value, (classmethod, staticmethod)):
+        value = value.__func__
+    if isinstance(value, property):
+        found = [f for f in (value.fget, value.fset, value.fdel) if f is not None]
+    elif isinstance(value, type):
+        found = [vars(value)[name] for name in ("__init__", "__call__", "forward") if name in vars(value)]
+        found = [f.__func__ if isinstance(f, (classmethod, staticmethod)) else f for f in found]
+    else:
+        found = [value]
+    chain = []
+    for function in found:
+        while isinstance(function, types.FunctionType):  # a decorator's wrapper and what it wraps
+            chain.append(function)
+            function = getattr(function, "__wrapped__", None)
+    if not chain or any(not (f.__module__ or "").startswith("smlib") for f in chain):
+        raise ExerciseError(f"unavailable({dotted!r}): not a function, method or class of smlib")
+    return chain
 
-    switched_off.__name__ = dotted.rsplit(".", 1)[-1]
-    return switched_off
+
+def _switched_off_code(function: types.FunctionType, dotted: str) -> types.CodeType:
+    """A code object that raises "write this one yourself", with as many free variables as
+    ``function``'s closure has cells (a function's code can only be swapped for such a one)."""
+    cells = [f"cell_{i}" for i in range(len(function.__code__.co_freevars))]
+    message = f"write this one yourself: {dotted} is switched off while this check runs"
+    body = (f"def factory({', '.join(cells)}):\n"
+            f"    def {function.__name__}(*args, **kwargs):\n"
+            f"        ({', '.join(cells)}{',' if cells else ''})\n"
+            f"        raise __import__('sys').modules[{__name__!r}].ExerciseError({message!r})\n"
+            f"    return {function.__name__}\n")
+    namespace: dict[str, Any] = {}
+    exec(compile(body, function.__code__.co_filename, "exec"), namespace)
+    code = namespace["factory"].__code__.co_consts
+    stub = next(c for c in code if isinstance(c, types.CodeType))
+    return stub.replace(co_name=function.__code__.co_name, co_qualname=function.__code__.co_qualname,
+                        co_filename=function.__code__.co_filename,
+                        co_firstlineno=function.__code__.co_firstlineno)
 
 
 @contextlib.contextmanager
 def unavailable(*names: str) -> Iterator[None]:
-    """Switch the named library functions (dotted paths) off, everywhere they can be reached.
+    """Switch the named smlib functions, methods and classes (public dotted paths) off while the
+    block runs.
 
-    The attribute is replaced where it is defined, and so is every other reference to the same
-    object in an imported ``smlib`` module or in ``__main__`` (a notebook's namespace), so that
-    ``from smlib.diffusion import q_sample`` or a re-export does not get around it. Everything
-    is put back on exit, also when the check fails.
+    The code of each function is swapped for code that raises ``ExerciseError("write this one
+    yourself ...")``, so the function fails under every name it is reachable by: an alias
+    (``my_q = q_sample``), a re-export, a bound method saved earlier (``qs = linear.q_sample``),
+    a ``functools.partial``, a closure or a default argument that holds it. A class is switched
+    off by its ``__init__``, ``__call__`` and ``forward``. Everything is put back on exit, also
+    when the block fails.
     """
-    replaced: list[tuple[Any, str, Any]] = []
-    targets = [(dotted, *_resolve(dotted)) for dotted in names]  # all resolved before any is replaced
+    targets = [(dotted, function) for dotted in names for function in _functions(dotted, _resolve(dotted))]
+    saved: list[tuple[types.FunctionType, types.CodeType]] = []
     try:
-        for dotted, owner, attribute, original in targets:
-            stub = _stub(dotted)
-            target = original.__func__ if isinstance(original, (classmethod, staticmethod)) else original
-            holders = [owner] + [m for key, m in list(sys.modules.items())
-                                 if m is not None and (key == "__main__" or key.startswith("smlib"))]
-            for holder in holders:
-                for key, value in list(vars(holder).items()):
-                    if value is target or (holder is owner and key == attribute):
-                        replaced.append((holder, key, value))
-                        setattr(holder, key, stub)
-                    elif isinstance(value, dict) and not key.startswith("__"):  # tables of functions
-                        for entry, item in list(value.items()):
-                            if item is target:
-                                replaced.append((value, entry, item))
-                                value[entry] = stub
+        for dotted, function in targets:
+            if any(function is done for done, _ in saved):
+                continue
+            stub = _switched_off_code(function, dotted)
+            saved.append((function, function.__code__))
+            function.__code__ = stub
         yield
     finally:
-        for holder, key, value in reversed(replaced):
-            if isinstance(holder, dict):
-                holder[key] = value
-            else:
-                setattr(holder, key, value)
+        for function, code in reversed(saved):
+            function.__code__ = code
 
 
 # ----------------------------------------------------------------------------------------------
@@ -110,13 +150,16 @@ def expect_close(got: Any, expected: Any, what: str, atol: float = 1e-6, rtol: f
     """ExerciseError unless ``got`` has ``expected``'s shape and values (to the tolerances)."""
     got, expected = _array(got, what), _array(expected, what)
     if got.shape != expected.shape:
-        raise ExerciseError(f"{what}: expected shape {expected.shape}, got {got.shape}")
+        raise ExerciseError(f"{what}: expected shape {expected.shape}, got {got.shape} (hint: check which axes you "
+                            "reduce over and how the inputs broadcast)")
     if not np.all(np.isfinite(got)):
-        raise ExerciseError(f"{what}: got NaN or infinite values")
+        raise ExerciseError(f"{what}: got NaN or infinite values (hint: look for a division by zero, a log or "
+                            "square root of a negative number)")
     if not np.allclose(got, expected, atol=atol, rtol=rtol):
         worst = np.unravel_index(np.argmax(np.abs(got - expected)), got.shape)
-        raise ExerciseError(f"{what}: expected {expected[worst]:.6g} at index {tuple(int(i) for i in worst)}, "
-                            f"got {got[worst]:.6g} (largest difference {np.abs(got - expected).max():.3g})")
+        raise ExerciseError(f"{what}: wrong value at index {tuple(int(i) for i in worst)}, got {got[worst]:.6g} "
+                            f"(off by {np.abs(got - expected).max():.3g} at worst; hint: work this case out by hand "
+                            "from the exercise's formula and compare it with your code line by line)")
 
 
 def expect(condition: bool, message: str) -> None:
@@ -193,8 +236,8 @@ def check_snr_crossing(crossing: Callable[[Any], int]) -> None:
 # notebooks/00
 # ----------------------------------------------------------------------------------------------
 
-_WINDOWING = ("smlib.windows.make_windows", "smlib.windows.window_slices", "smlib.windows._mirror",
-              "smlib.windows.count_windows", "smlib.windows.padded_windows", "smlib.windows.window_clips")
+_WINDOWING = ("smlib.windows.make_windows", "smlib.windows.window_slices", "smlib.windows.count_windows",
+              "smlib.windows.padded_windows", "smlib.windows.window_clips")
 
 
 def _reference_windows(clip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -286,9 +329,8 @@ def check_quat_mul(quat_mul: Callable[[np.ndarray, np.ndarray], Any]) -> None:
 # ----------------------------------------------------------------------------------------------
 
 _SAMPLERS = ("smlib.diffusion.Diffusion.q_posterior", "smlib.diffusion.Diffusion.ddpm_step",
-             "smlib.diffusion.Diffusion.ddpm_sample", "smlib.diffusion.Diffusion._ddpm_loop",
-             "smlib.diffusion.Diffusion.ddim_step", "smlib.diffusion.Diffusion.ddim_sample",
-             "smlib.diffusion.Diffusion._ddim_loop", "smlib.diffusion.Diffusion.style_transfer",
+             "smlib.diffusion.Diffusion.ddpm_sample", "smlib.diffusion.Diffusion.ddim_step",
+             "smlib.diffusion.Diffusion.ddim_sample", "smlib.diffusion.Diffusion.style_transfer",
              "smlib.diffusion.Diffusion.predict_x0", "smlib.diffusion.Diffusion.convert",
              "smlib.diffusion.to_x0_eps")
 
@@ -393,8 +435,7 @@ def check_guided(guided: Callable[..., Any]) -> None:
 # notebooks/03
 # ----------------------------------------------------------------------------------------------
 
-_RESBLOCK = ("smlib.models.ResBlock", "smlib.models.ResBlock.__init__", "smlib.models.ResBlock.forward",
-             "smlib.models.Stage")
+_RESBLOCK = ("smlib.models.ResBlock", "smlib.models.Stage")
 _RESBLOCK_KEYS = ("norm1.weight", "norm1.bias", "conv1.weight", "conv1.bias", "film.weight", "film.bias",
                   "norm2.weight", "norm2.bias", "conv2.weight", "conv2.bias")
 
@@ -610,7 +651,7 @@ def check_ema_decay(ema_decay: Callable[[int, float], float]) -> None:
     for decay in (0.5, 0.99, 0.999, 0.9999):
         for n in (0, 1, 2, 9, 10, 100, 1000, 8990, 8991, 89_990, 89_991, 10**6):
             expected = min(decay, (1.0 + n) / (10.0 + n))
-            got = _run(ema_decay, ("smlib.train.EMA",), n, decay)
+            got = _run(ema_decay, ("smlib.train.EMA", "smlib.train.EMA.update"), n, decay)
             expect_close(got, expected, f"ema_decay(n={n}, decay={decay})", atol=1e-12, rtol=1e-12)
 
 
@@ -629,7 +670,7 @@ def _tiny_denoiser(seed: int) -> tuple[Any, Any]:
     return model, diffusion
 
 
-_TRAIN_STEP = ("smlib.train.loss_terms", "smlib.train._update", "smlib.train.EMA", "smlib.train.train",
+_TRAIN_STEP = ("smlib.train.loss_terms", "smlib.train.EMA", "smlib.train.EMA.update", "smlib.train.train",
                "smlib.losses.noise_loss")
 
 
@@ -738,9 +779,9 @@ def check_train_steps(train_steps: Callable[..., Any]) -> None:
 _DDIM = ("smlib.diffusion.Diffusion.ddim_step", "smlib.diffusion.Diffusion.ddpm_step", "smlib.diffusion.to_x0_eps",
          "smlib.diffusion.from_x0", "smlib.diffusion.Diffusion.predict_eps", "smlib.diffusion.Diffusion.convert")
 _SDEDIT = ("smlib.diffusion.Diffusion.ddim_step", "smlib.diffusion.Diffusion.style_transfer",
-           "smlib.diffusion.Diffusion._ddim_loop", "smlib.diffusion.Diffusion.ddim_sample",
+           "smlib.diffusion.Diffusion.ddim_sample",
            "smlib.diffusion.Diffusion.q_sample", "smlib.diffusion.Diffusion.ddim_invert",
-           "smlib.diffusion.Diffusion._x0_hat", "smlib.diffusion.Diffusion.timestep_grid",
+           "smlib.diffusion.Diffusion.timestep_grid",
            "smlib.diffusion.Diffusion.start_step", "smlib.editing.transfer", "smlib.diffusion.to_x0_eps")
 
 
@@ -808,8 +849,8 @@ def check_hold_known(hold_known: Callable[..., Any]) -> None:
     """``hold_known(x, known, mask, alpha_bar_s, noise)`` -> ``x`` with its known part (``mask`` 1,
     broadcasting) replaced by ``known`` noised to level s with Eq. 7 and the given ``noise``;
     ``alpha_bar_s=None`` means the clean end (``known`` itself)."""
-    switched = ("smlib.diffusion.Diffusion._hold_known", "smlib.diffusion.Diffusion.q_sample",
-                "smlib.diffusion.Diffusion._renoise")
+    switched = ("smlib.diffusion.Diffusion.q_sample", "smlib.diffusion.Diffusion.ddim_sample",
+                "smlib.diffusion.Diffusion.ddpm_sample")
     rng = np.random.default_rng(9)
     cases = (((7, 2), np.array([[1.0, 0.0]])), ((3, 5, 8), (np.arange(8) < 3).astype(float)[None, None]),
              ((2, 4, 6), rng.integers(0, 2, size=(2, 4, 6)).astype(float)))
@@ -829,7 +870,7 @@ def check_hold_known(hold_known: Callable[..., Any]) -> None:
 # ----------------------------------------------------------------------------------------------
 
 
-_FID_LIBRARY = ("smlib.metrics.fid", "smlib.metrics.frechet_distance", "smlib.metrics._trace_sqrt_product")
+_FID_LIBRARY = ("smlib.metrics.fid", "smlib.metrics.frechet_distance")
 _BOOTSTRAP_LIBRARY = ("smlib.metrics.bootstrap_ci", "smlib.metrics.resample_rows", "smlib.ablation.ratio_interval")
 
 
@@ -1102,7 +1143,7 @@ def check_new_variant(make_variant: Callable[..., dict]) -> None:
     data, classifiers = _study_inputs()
     budget, steps = ablation.BUDGETS["quick"], 3
     out_dir = Path(tempfile.mkdtemp(prefix="smlib-variant-")) / "no_foot_skate"
-    shortcuts = ("smlib.ablation.run_ablation", "smlib.ablation._ensure_trained", "smlib.ablation._ensure_evaluated")
+    shortcuts = ("smlib.ablation.run_ablation",)
     metrics = _run(make_variant, shortcuts, data, classifiers, out_dir, budget, steps)
     expect(isinstance(metrics, dict), f"return the metrics dict of evaluate_model, got {type(metrics).__name__}")
     expect((out_dir / "config.json").is_file(), "no config.json in out_dir: train the variant into out_dir")

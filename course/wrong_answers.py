@@ -918,3 +918,188 @@ register(exercises.check_leave_style_out,
          library=(lambda data, style: __import__("smlib.data", fromlist=["PreparedData"]).PreparedData.from_clips(
              [n for n, st in zip(data.clip_names, data.clip_styles) if st != __import__("smlib.xia", fromlist=["x"]).STYLES.index(style)],
              [c for c, st in zip(data.clips, data.clip_styles) if st != __import__("smlib.xia", fromlist=["x"]).STYLES.index(style)]),))
+
+
+# ----------------------------------------------------------------------------------------------
+# Answers that do no work: the library function reached by another name
+# ----------------------------------------------------------------------------------------------
+
+import functools  # noqa: E402
+import importlib  # noqa: E402
+
+
+def _smlib(dotted: str) -> Any:
+    """The object at a dotted path, looked up now (as a notebook cell before the check would)."""
+    module, _, name = dotted.rpartition(".")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except ModuleNotFoundError:
+        owner, _, attribute = module.rpartition(".")
+        return getattr(getattr(importlib.import_module(owner), attribute), name)
+
+
+def no_work(check: Callable[..., None], dotted: str, call: Callable[..., Any] | None = None,
+            bound: Callable[[], Any] | None = None) -> None:
+    """Register the answers that hand the check the library function ``dotted`` under another name.
+
+    ``call(library, *args)`` adapts the library callable to the exercise's signature (None: it has
+    the exercise's signature already, so the plain alias is an answer). ``bound()`` makes, now, a
+    bound method that does the work, for a method of an object built in an earlier cell; it is
+    called as ``call(bound_method, *args)``. Each answer must fail: the library function is
+    switched off at its code, whatever holds it.
+    """
+    library = _smlib(dotted)
+    adapt = call if call is not None else (lambda f, *a, **k: f(*a, **k))
+
+    def default_argument(*args: Any, _library: Any = library, **kwargs: Any) -> Any:
+        return adapt(_library, *args, **kwargs)
+
+    answers = {"an alias of the library function": (library if call is None else
+                                                   (lambda *a, **k: adapt(library, *a, **k)),),
+               "the library function in a default argument": (default_argument,),
+               "functools.partial of the library function": (functools.partial(adapt, library),),
+               "the library function in a closure": ((lambda f: lambda *a, **k: adapt(f, *a, **k))(library),)}
+    if bound is not None:
+        method = bound()
+        answers["a bound method saved in an earlier cell"] = (lambda *a, **k: adapt(method, *a, **k),)
+    EXERCISES[check.__name__]["no_work"] = answers
+
+
+def _built_diffusions() -> dict[tuple, Any]:
+    from smlib.diffusion import Diffusion
+
+    return {args: Diffusion(*args) for args in ((), ("linear", 25), ("linear", 1000))}
+
+
+_BUILT = _built_diffusions()  # built before any check runs, as a notebook's earlier cell would
+
+
+def _diffusion(*args: Any) -> Any:
+    return _BUILT[args]
+
+
+def _schedule_of(make: Any, kind: str, T: int) -> dict:
+    d = make(kind, T)
+    return {"betas": d.betas, "alphas": d.alphas, "alphas_cumprod": d.alphas_cumprod, "snr": d.snr()}
+
+
+def _posterior_of(make: Any, betas: Any) -> tuple:
+    d = make("linear", len(betas))
+    return d.posterior_mean_coef1, d.posterior_mean_coef2, d.posterior_variance
+
+
+def _guided_by(guidance: Any, p_c: Any, p_s: Any, p_n: Any, ws: float, wc: float) -> Any:
+    table = {0: p_c, 1: p_s, 2: p_n}
+
+    def model(x, t, style, content):
+        return table[0 if (style[0] == 0 and content[0] == 0) else 1 if style[0] == 1 else 2]
+
+    labels = torch.zeros(len(p_c), dtype=torch.long)
+    if isinstance(guidance, type):
+        return guidance(model, ws, wc, null_style=1, null_content=1)(p_c, torch.zeros(len(p_c)), style=labels,
+                                                                      content=labels)
+    guidance.__self__.model, guidance.__self__.style_scale, guidance.__self__.content_scale = model, ws, wc
+    return guidance(p_c, torch.zeros(len(p_c)), style=labels, content=labels)
+
+
+def _saved_guidance() -> Any:
+    from smlib.diffusion import ClassifierFreeGuidance
+
+    return ClassifierFreeGuidance(lambda *a, **k: None, 0.0, 0.0, null_style=1, null_content=1).forward
+
+
+def _saved_denoiser() -> Any:
+    from smlib.models import Denoiser, ModelConfig
+
+    return Denoiser(ModelConfig(prediction="x0", preconditioning="edm"), _diffusion()).preconditioning
+
+
+def _saved_ema() -> Any:
+    from smlib.train import EMA
+
+    return EMA(torch.nn.Linear(1, 1, bias=False), 0.9999).update
+
+
+def _decay_by(update: Any, n: int, decay: float) -> float:
+    from smlib.train import EMA
+
+    net = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        net.weight.fill_(0.0)
+    ema = EMA(net, decay) if update is EMA else update.__self__
+    ema.decay = decay
+    with torch.no_grad():
+        ema.model.weight.fill_(0.0)
+        net.weight.fill_(1.0)
+    (ema.update if update is EMA else update)(net, n)
+    return 1 - float(ema.model.weight)
+
+
+def _train_steps_with(make_ema: Any, model, ema, batches, optimizer, diffusion, decay, generator):
+    averaged = make_ema(model, decay)
+    return _nb05_train_steps(model, list(averaged.model.parameters()), batches, optimizer, diffusion, decay, generator)
+
+
+no_work(exercises.check_schedules, "smlib.diffusion.Diffusion", _schedule_of)
+no_work(exercises.check_q_sample, "smlib.diffusion.Diffusion.q_sample",
+        lambda q, x0, t, noise, betas: q(_diffusion(), x0, t, noise) if not hasattr(q, "__self__") else q(x0, t, noise),
+        bound=lambda: _diffusion().q_sample)
+no_work(exercises.check_snr_crossing, "smlib.diffusion.Diffusion.snr",
+        lambda snr, betas: int(torch.nonzero((snr(_diffusion()) if not hasattr(snr, "__self__") else snr()) < 1)[0]),
+        bound=lambda: _diffusion().snr)
+no_work(exercises.check_windows, "smlib.windows.make_windows",
+        lambda make, clip: (make(clip), __import__("smlib.windows", fromlist=["x"]).padded_windows(len(clip))))
+no_work(exercises.check_contacts, "smlib.features.foot_contacts")
+no_work(exercises.check_quat_mul, "smlib.rotations.quat_mul")
+no_work(exercises.check_posterior, "smlib.diffusion.Diffusion", _posterior_of)
+no_work(exercises.check_ddpm_sample, "smlib.diffusion.Diffusion.ddpm_sample",
+        lambda sample, model, shape, betas, generator: (
+            sample(_diffusion("linear", len(betas)), model, shape, generator=generator, dtype=torch.float64, clip_x0=None)
+            if not hasattr(sample, "__self__") else sample(model, shape, generator=generator, dtype=torch.float64,
+                                                          clip_x0=None)).x0,
+        bound=lambda: _diffusion("linear", 25).ddpm_sample)
+no_work(exercises.check_guided, "smlib.diffusion.ClassifierFreeGuidance", _guided_by, bound=_saved_guidance)
+no_work(exercises.check_resblock, "smlib.models.ResBlock")
+no_work(exercises.check_preconditioning, "smlib.models.Denoiser.preconditioning",
+        lambda pre, alpha_bar, s: tuple(c.reshape(-1) for c in pre(torch.arange(len(alpha_bar))))
+        if hasattr(pre, "__self__") else _library_preconditioning(alpha_bar, s),
+        bound=_saved_denoiser)
+no_work(exercises.check_timestep_embedding, "smlib.models.timestep_embedding")
+no_work(exercises.check_total_loss, "smlib.losses.total_loss", lambda total, terms, weights: total(terms, weights)[0])
+no_work(exercises.check_acceleration_loss, "smlib.losses.acceleration_loss")
+no_work(exercises.check_foot_skate, "smlib.losses.foot_skate_loss")
+no_work(exercises.check_ema_decay, "smlib.train.EMA", _decay_by, bound=_saved_ema)
+no_work(exercises.check_train_steps, "smlib.train.EMA", _train_steps_with)
+no_work(exercises.check_ddim_step, "smlib.diffusion.Diffusion.ddim_step",
+        lambda step, x_t, t, t_next, x0_hat, alpha_bar: (step(x_t, t, t_next, x0_hat) if hasattr(step, "__self__")
+                                                          else step(_diffusion(), x_t, t, t_next, x0_hat)),
+        bound=lambda: _diffusion().ddim_step)
+no_work(exercises.check_sdedit, "smlib.diffusion.Diffusion.style_transfer",
+        lambda transfer, model, x0, t0, steps, alpha_bar, noise, **cond: (
+            transfer(model, x0, t0, sampling_steps=steps, noise=noise, clip_x0=None, **cond)
+            if hasattr(transfer, "__self__") else
+            transfer(model.diffusion, model, x0, t0, sampling_steps=steps, noise=noise, clip_x0=None, **cond)).x0,
+        bound=lambda: _diffusion().style_transfer)
+no_work(exercises.check_hold_known, "smlib.diffusion.Diffusion.q_sample",
+        lambda q, x, known, mask, alpha_bar_s, noise: torch.lerp(x, known, mask) if alpha_bar_s is None else torch.lerp(
+            x, (q if hasattr(q, "__self__") else functools.partial(q, _diffusion()))(
+                known, int(torch.argmin((_diffusion().alphas_cumprod - alpha_bar_s).abs())), noise), mask),
+        bound=lambda: _diffusion().q_sample)
+no_work(exercises.check_fid, "smlib.metrics.fid")
+no_work(exercises.check_clip_bootstrap, "smlib.metrics.bootstrap_ci",
+        lambda ci, metric, a, b, ga, gb, n_boot, seed: ci(metric, a, b, n_boot=n_boot, seed=seed, groups_a=ga,
+                                                          groups_b=gb))
+no_work(exercises.check_matched_floor, "smlib.metrics.matched_real_floor",
+        lambda floor, train, ts, tc, ref, rs, rc, metric, repeats, seed: floor(train, ref, (ts, tc), (rs, rc), seed=seed,
+                                                                                repeats=repeats, metric=metric))
+no_work(exercises.check_new_variant, "smlib.ablation.run_ablation",
+        lambda run, data, classifiers, out_dir, budget, steps: run(budget, data, out_dir, variants=("no_physical",),
+                                                                   max_steps=steps, progress=False))
+no_work(exercises.check_ratio_interval, "smlib.ablation.ratio_interval",
+        lambda ratio, gen, ref, real, groups, real_groups, metric, n_boot, seed: ratio(
+            gen, ref, real, n_boot=n_boot, seed=seed, groups=groups, real_groups=real_groups))
+no_work(exercises.check_clip_predictions, "smlib.evaluate.clip_predictions")
+no_work(exercises.check_leave_style_out, "smlib.data.PreparedData.from_clips",
+        lambda from_clips, data, style: from_clips(
+            [n for n, st in zip(data.clip_names, data.clip_styles) if st != __import__("smlib.xia", fromlist=["x"]).STYLES.index(style)],
+            [c for c, st in zip(data.clips, data.clip_styles) if st != __import__("smlib.xia", fromlist=["x"]).STYLES.index(style)]))
