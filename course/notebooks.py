@@ -5,8 +5,9 @@ convention (docs/teaching.md):
 
 - a markdown cell tagged ``exercise`` states a task; the code cell after it, tagged
   ``solution``, holds the answer between ``### BEGIN SOLUTION`` and ``### END SOLUTION``; the
-  cell after that, tagged ``check``, calls a self-check from ``course.checks`` (which switches
-  the library's own version off while the answer runs). A tag ``points-N`` on the check cell
+  cell after that, tagged ``check``, calls a visible self-check from ``course.checks`` and,
+  between ``### BEGIN HIDDEN TESTS`` and ``### END HIDDEN TESTS``, the hidden test of the same
+  name from ``course.hidden`` (both switch the library's own version off while the answer runs). A tag ``points-N`` on the check cell
   gives its points (default 1). Later cells use the library's version, so a student who is
   stuck can still run the rest;
 - a markdown cell tagged ``question`` asks an open question ("show that ...", "what happens
@@ -14,7 +15,8 @@ convention (docs/teaching.md):
   (``points-N`` on it: graded by hand).
 
 ``python -m course student notebooks/ OUT/`` writes copies in which every solution block
-is replaced by ``raise NotImplementedError(...)`` and every answer by a placeholder.
+is replaced by ``raise NotImplementedError(...)``, every answer by a placeholder and every hidden
+test block removed.
 ``python -m course mark notebooks/`` writes the nbgrader metadata (solution / grade /
 locked, grade ids, points) into the notebooks, so that nbgrader's ``generate_assignment`` and
 ``autograde`` work on them as they are. ``python -m course check notebooks/`` lists the
@@ -31,6 +33,7 @@ from smlib.errors import SmlibError
 from smlib.files import atomic_write_text
 
 BEGIN, END = "### BEGIN SOLUTION", "### END SOLUTION"
+BEGIN_HIDDEN, END_HIDDEN = "### BEGIN HIDDEN TESTS", "### END HIDDEN TESTS"
 STUB = 'raise NotImplementedError("Exercise: replace this line with your answer")'
 ANSWER_PLACEHOLDER = "*Write your answer here.*"
 SUBSTANTIAL_LINES = 10  # an exercise whose answer has at least this many lines of code
@@ -84,6 +87,27 @@ def strip_solution(source: str) -> str:
     return "\n".join(out)
 
 
+def strip_hidden_tests(source: str) -> str:
+    """Remove each BEGIN/END HIDDEN TESTS block (markers included), as nbgrader's release does."""
+    out: list[str] = []
+    inside = False
+    for number, line in enumerate(source.splitlines(), 1):
+        marker = line.strip()
+        if marker == BEGIN_HIDDEN:
+            if inside:
+                raise SmlibError(f"line {number}: nested '{BEGIN_HIDDEN}'")
+            inside = True
+        elif marker == END_HIDDEN:
+            if not inside:
+                raise SmlibError(f"line {number}: '{END_HIDDEN}' without '{BEGIN_HIDDEN}'")
+            inside = False
+        elif not inside:
+            out.append(line)
+    if inside:
+        raise SmlibError(f"'{BEGIN_HIDDEN}' without '{END_HIDDEN}'")
+    return "\n".join(out)
+
+
 def solution_lines(source: str) -> int:
     """Lines of code (not blank, not comments) between the solution markers."""
     lines, inside, count = source.splitlines(), False, 0
@@ -99,7 +123,8 @@ def solution_lines(source: str) -> int:
 
 
 def student_notebook(notebook: dict) -> dict:
-    """A copy of a notebook (nbformat 4 JSON dict) with the solutions stubbed and the answers removed."""
+    """A copy of a notebook (nbformat 4 JSON dict) with the solutions stubbed, the answers and the hidden
+    tests removed."""
     copy = json.loads(json.dumps(notebook))
     for cell in copy["cells"]:
         tags = _tags(cell)
@@ -109,6 +134,8 @@ def student_notebook(notebook: dict) -> dict:
             continue
         if "solution" in tags:
             cell["source"] = strip_solution(_source(cell))
+        if "check" in tags:
+            cell["source"] = strip_hidden_tests(_source(cell))
         cell["outputs"], cell["execution_count"] = [], None
     return copy
 
@@ -136,6 +163,24 @@ def nbgrader_metadata(notebook: dict, name: str) -> dict:
     return copy
 
 
+def _hidden_test_problems(source: str) -> list[str]:
+    """A check cell runs, for each visible check it calls, the hidden test of that name (if there is
+    one) inside a BEGIN/END HIDDEN TESTS block, so that the released copy keeps the visible one only."""
+    from course import hidden
+
+    try:
+        shown = strip_hidden_tests(source)
+    except SmlibError as error:
+        return [f"check cell: {error}"]
+    problems = []
+    for name in re.findall(r"\bchecks\.(check_\w+)\(", shown):
+        if hasattr(hidden, name) and f"hidden.{name}(" not in source:
+            problems.append(f"check cell calls checks.{name} without hidden.{name} in a '{BEGIN_HIDDEN}' block")
+    if "hidden." in shown:
+        problems.append(f"check cell uses course.hidden outside a '{BEGIN_HIDDEN}' block")
+    return problems
+
+
 def convention_problems(notebook: dict) -> list[str]:
     """What a notebook lacks under the course convention (empty list = fine)."""
     cells = notebook.get("cells", [])
@@ -161,6 +206,9 @@ def convention_problems(notebook: dict) -> list[str]:
         problems.append(f"no exercise asks for {SUBSTANTIAL_LINES} or more lines of code")
     if not any("check" in t and "checks.check_" in _source(c) for c, t in zip(cells, kinds)):
         problems.append("no cell tagged 'check' calling course.checks")
+    for c, t in zip(cells, kinds):
+        if "check" in t:
+            problems += _hidden_test_problems(_source(c))
     questions = [i for i, t in enumerate(kinds) if "question" in t]
     if not questions:
         problems.append("no open question (a markdown cell tagged 'question')")

@@ -2,8 +2,10 @@
 
 For every check in ``course.checks`` this module registers the teachers' answer (it must
 pass), at least three plausible wrong answers a student might write (each must fail) and an
-answer that only calls the library (it must fail too: the library is switched off while a
-check runs). Each answer is the tuple of arguments the check takes. One section per notebook.
+answer that only calls the library, and (``no_work``) answers that hand the check the library
+function under another name: an alias, a default argument, a partial, a closure, a bound method
+saved earlier (they must fail too: the library is switched off at its code while a check runs).
+Each answer is the tuple of arguments the check takes. One section per notebook.
 """
 
 from __future__ import annotations

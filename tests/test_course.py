@@ -51,6 +51,36 @@ def test_strip_whole_cell_without_markers_and_rejects_unbalanced():
         strip_solution(f"x = 1\n{END}")
 
 
+def test_student_copy_drops_the_hidden_tests_and_keeps_the_visible_check():
+    from course.notebooks import BEGIN_HIDDEN, END_HIDDEN, strip_hidden_tests
+
+    teacher = _notebook()
+    check = "assert double(3) == 6\n" + f"{BEGIN_HIDDEN}\nassert double(-4) == -8\n{END_HIDDEN}\nprint('ok')"
+    teacher["cells"][3]["source"] = check
+    student = student_notebook(teacher)
+    assert student["cells"][3]["source"].splitlines() == ["assert double(3) == 6", "print('ok')"]
+    assert teacher["cells"][3]["source"] == check, "the teacher copy must not be modified"
+    with pytest.raises(ValueError, match="without"):
+        strip_hidden_tests(f"{BEGIN_HIDDEN}\nx = 1")
+    with pytest.raises(ValueError, match="without"):
+        strip_hidden_tests(f"x = 1\n{END_HIDDEN}")
+
+
+def test_a_check_cell_must_run_its_hidden_test_inside_the_hidden_block():
+    from course.notebooks import _hidden_test_problems
+
+    good = "checks.check_fid(f)\n### BEGIN HIDDEN TESTS\nfrom course import hidden\nhidden.check_fid(f)\n### END HIDDEN TESTS"
+    assert _hidden_test_problems(good) == []
+    assert "without hidden.check_fid" in _hidden_test_problems("checks.check_fid(f)")[0]
+    assert "outside" in _hidden_test_problems("checks.check_fid(f)\nhidden.check_fid(f)")[-1]
+
+
+def test_released_notebooks_run_no_hidden_test():
+    for path in NOTEBOOKS:
+        released = json.dumps(student_notebook(json.loads(path.read_text())))
+        assert "hidden.check_" not in released and "HIDDEN TESTS" not in released, path.name
+
+
 def test_student_copy_fails_until_answered_and_teacher_copy_passes():
     teacher = _notebook()
     _run_cells(teacher)  # the full notebook's self-check passes
@@ -154,6 +184,7 @@ def _graded_demo() -> dict:
     notebook = _notebook()
     notebook["cells"][0]["source"] += " See [the paper map](../docs/paper_map.md)."
     notebook["cells"][3]["metadata"]["tags"].append("points-2")
+    notebook["cells"][3]["source"] += "\n### BEGIN HIDDEN TESTS\nassert double(-4) == -8\n### END HIDDEN TESTS"
     notebook["cells"] += [_cell("markdown", "Why does doubling twice quadruple?", ["question"]),
                           _cell("markdown", "Because 2 x 2 = 4.", ["answer", "points-1"])]
     notebook["metadata"] = {"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}}
@@ -191,6 +222,7 @@ def test_nbgrader_generates_the_assignment_and_autogrades_it(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     released = json.loads((course / "release" / "ps1" / "demo.ipynb").read_text())
     assert "return 2 * x" not in json.dumps(released)
+    assert "double(-4)" not in json.dumps(released) and "assert double(3) == 6" in json.dumps(released)
     for student, source in (("teacher", course / "source" / "ps1"), ("student", course / "release" / "ps1")):
         (course / "submitted" / student / "ps1").mkdir(parents=True)
         shutil.copy(source / "demo.ipynb", course / "submitted" / student / "ps1" / "demo.ipynb")
