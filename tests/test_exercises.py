@@ -145,3 +145,18 @@ def test_the_installed_library_ships_no_reference_answer():
     assert importlib.util.find_spec("smlib.exercises") is None
     for name in ("_reference_windows", "_posterior_closed_form", "_ddim_step_float64", "_fid_by_eigen"):
         assert not hasattr(checks, name), f"course.checks (the students' copy) still holds {name}"
+
+
+def test_a_notebook_shows_a_failing_check_as_its_one_line():
+    """IPython (a notebook kernel, nbgrader's autograde) prints the line and no traceback."""
+    import contextlib
+    import io
+
+    interactiveshell = pytest.importorskip("IPython.core.interactiveshell")
+    shell = interactiveshell.InteractiveShell.instance()
+    shown = io.StringIO()
+    with contextlib.redirect_stdout(shown), contextlib.redirect_stderr(shown):
+        result = shell.run_cell("from course import checks\nchecks.check_quat_mul(lambda a, b: a)")
+    assert isinstance(result.error_in_exec, checks.ExerciseError)
+    lines = shown.getvalue().strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("ExerciseError: quat_mul(identity, q): wrong value"), lines
