@@ -381,6 +381,22 @@ def _random_classifiers(data: Any) -> Any:
 
 
 
+#: What each of the other exercises switches off while the answer runs (public smlib names only).
+_CONTACTS = ("smlib.features.foot_contacts", "smlib.features.motion_to_features")
+_QUAT_MUL = ("smlib.rotations.quat_mul",)
+_GUIDANCE = ("smlib.diffusion.ClassifierFreeGuidance", "smlib.diffusion.ClassifierFreeGuidance.forward")
+_PRECONDITIONING = ("smlib.models.Denoiser.preconditioning", "smlib.models.Denoiser.loss_weight")
+_EMBEDDING = ("smlib.models.timestep_embedding",)
+_ACCELERATION = ("smlib.losses.acceleration_loss", "smlib.losses.velocity_loss")
+_FOOT_SKATE = ("smlib.losses.foot_skate_loss", "smlib.postprocess.foot_skating")
+_EMA = ("smlib.train.EMA", "smlib.train.EMA.update")
+_FLOOR = ("smlib.metrics.label_matched_indices", "smlib.metrics.matched_real_floor", "smlib.metrics.real_floor")
+_VARIANT = ("smlib.ablation.run_ablation",)
+_PREDICTIONS = ("smlib.evaluate.clip_predictions",)
+_LEAVE_OUT = ("smlib.data.PreparedData.from_clips", "smlib.data.prepare", "smlib.data.load_dataset")
+_HOLD_KNOWN = ("smlib.diffusion.Diffusion.q_sample", "smlib.diffusion.Diffusion.ddim_sample", "smlib.diffusion.Diffusion.ddpm_sample")
+
+
 # ----------------------------------------------------------------------------------------------
 # The visible checks: what any correct answer must satisfy (the exact values are hidden tests)
 # ----------------------------------------------------------------------------------------------
@@ -465,7 +481,7 @@ def check_contacts(contacts: Callable[[np.ndarray], Any]) -> None:
     """``contacts(positions [T, 31, 3])`` -> ``[T, 4]`` of 0/1: a body standing still is in contact
     everywhere, one moving a metre per frame nowhere."""
     still = np.ones((10, 31, 3))
-    switched = ("smlib.features.foot_contacts", "smlib.features.motion_to_features")
+    switched = _CONTACTS
     got = _tensor(_run(contacts, switched, still.copy()), "contacts of a still body", (10, 4))
     expect(bool(np.all(got == 1)), "a body standing still should have every foot joint in contact")
     moving = still + np.arange(10.0)[:, None, None]
@@ -478,7 +494,7 @@ def check_quat_mul(quat_mul: Callable[[np.ndarray, np.ndarray], Any]) -> None:
     side, norms multiply, leading axes broadcast, and i j = k."""
     rng = np.random.default_rng(3)
     q, one = rng.normal(size=(5, 4)), np.tile([1.0, 0, 0, 0], (5, 1))
-    switched = ("smlib.rotations.quat_mul",)
+    switched = _QUAT_MUL
     expect_close(_run(quat_mul, switched, one, q), q, "quat_mul(identity, q)")
     expect_close(_run(quat_mul, switched, q, one), q, "quat_mul(q, identity)")
     p = rng.normal(size=(5, 4))
@@ -522,7 +538,7 @@ def check_guided(guided: Callable[..., Any]) -> None:
     itself at zero scales, and itself again when every branch agrees."""
     p = torch.randn(2, 3, 4, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
     q = torch.randn(2, 3, 4, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
-    switched = ("smlib.diffusion.ClassifierFreeGuidance", "smlib.diffusion.ClassifierFreeGuidance.forward")
+    switched = _GUIDANCE
     expect_close(_run(guided, switched, p, q, q, 0.0, 0.0), p, "guided at zero scales (p_c)")
     expect_close(_run(guided, switched, p, p, p, 2.0, 3.0), p, "guided when every branch predicts the same")
 
@@ -546,7 +562,7 @@ def check_preconditioning(preconditioning: Callable[[Any, float], tuple[Any, Any
     """``preconditioning(alpha_bar [T], sigma_data)`` -> ``(c_skip, c_out, c_in)``, each ``[T]`` and
     positive; where there is almost no noise, c_skip is about 1 and c_out about 0."""
     alpha_bar = torch.cumprod(1 - torch.linspace(1e-4, 0.02, 1000, dtype=torch.float64), 0)
-    got = _run(preconditioning, ("smlib.models.Denoiser.preconditioning", "smlib.models.Denoiser.loss_weight"),
+    got = _run(preconditioning, _PRECONDITIONING,
                alpha_bar, 1.0)
     expect(isinstance(got, (tuple, list)) and len(got) == 3, "preconditioning should return (c_skip, c_out, c_in)")
     c_skip, c_out, c_in = (_tensor(v, name, (1000,)) for v, name in zip(got, ("c_skip", "c_out", "c_in")))
@@ -557,7 +573,7 @@ def check_preconditioning(preconditioning: Callable[[Any, float], tuple[Any, Any
 
 def check_timestep_embedding(embedding: Callable[[Any, int], Any]) -> None:
     """``embedding(t [B], dim)`` -> ``[B, dim]`` in [-1, 1]; at t = 0 every sine is 0 and every cosine 1."""
-    got = _tensor(_run(embedding, ("smlib.models.timestep_embedding",), torch.tensor([0, 3, 999]), 16),
+    got = _tensor(_run(embedding, _EMBEDDING, torch.tensor([0, 3, 999]), 16),
                   "embedding(t, 16)", (3, 16))
     expect(bool(np.all(np.abs(got) <= 1 + 1e-6)), "sines and cosines lie in [-1, 1]")
     expect_close(got[0], [0.0] * 8 + [1.0] * 8, "embedding of t = 0 ([sines..., cosines...])", atol=1e-6)
@@ -580,7 +596,7 @@ def check_total_loss(total_loss: Callable[..., Any]) -> None:
 def check_acceleration_loss(acceleration_loss: Callable[..., Any]) -> None:
     """``acceleration_loss(x0_hat, target)``: a scalar tensor with a gradient to ``x0_hat``; 0 for a clip
     against itself and for steady motion against a still clip, positive otherwise."""
-    switched = ("smlib.losses.acceleration_loss", "smlib.losses.velocity_loss")
+    switched = _ACCELERATION
     x = torch.randn(2, 3, 10, dtype=torch.float64, generator=torch.Generator().manual_seed(1), requires_grad=True)
     got = _run(acceleration_loss, switched, x, torch.zeros(2, 3, 10, dtype=torch.float64))
     expect(isinstance(got, torch.Tensor) and got.requires_grad and got.numel() == 1,
@@ -595,7 +611,7 @@ def check_acceleration_loss(acceleration_loss: Callable[..., Any]) -> None:
 def check_foot_skate(foot_skate: Callable[..., Any]) -> None:
     """``foot_skate(feet [B, T, 4, 3], contacts [B, 4, T])``: 0 with every foot in the air, 0 for planted
     feet that only move up and down, positive for planted feet that slide."""
-    switched = ("smlib.losses.foot_skate_loss", "smlib.postprocess.foot_skating")
+    switched = _FOOT_SKATE
     feet = torch.randn(1, 6, 4, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
     down, up = torch.ones(1, 4, 6, dtype=torch.float64), torch.zeros(1, 4, 6, dtype=torch.float64)
     expect_close(_run(foot_skate, switched, feet, up), np.float64(0), "every foot in the air", atol=1e-12)
@@ -608,7 +624,7 @@ def check_foot_skate(foot_skate: Callable[..., Any]) -> None:
 
 def check_ema_decay(ema_decay: Callable[[int, float], float]) -> None:
     """``ema_decay(n, decay)``: 0.1 at the first update, never above ``decay``, ``decay`` itself late on."""
-    switched = ("smlib.train.EMA", "smlib.train.EMA.update")
+    switched = _EMA
     expect_close(_run(ema_decay, switched, 0, 0.9999), 0.1, "ema_decay(0, 0.9999) (1 / 10)", atol=1e-12)
     expect_close(_run(ema_decay, switched, 10**7, 0.999), 0.999, "ema_decay(10**7, 0.999)", atol=1e-12)
     expect(all(_run(ema_decay, switched, n, 0.5) <= 0.5 for n in (0, 5, 50)), "the decay must never exceed `decay`")
@@ -664,8 +680,7 @@ def check_sdedit(sdedit: Callable[..., Any]) -> None:
 def check_hold_known(hold_known: Callable[..., Any]) -> None:
     """``hold_known(x, known, mask, alpha_bar_s, noise)``: ``x`` unchanged where the mask is 0, ``known``
     itself at the clean end (``alpha_bar_s=None``) where it is 1."""
-    switched = ("smlib.diffusion.Diffusion.q_sample", "smlib.diffusion.Diffusion.ddim_sample",
-                "smlib.diffusion.Diffusion.ddpm_sample")
+    switched = _HOLD_KNOWN
     g = torch.Generator().manual_seed(9)
     x, known, noise = (torch.randn(2, 3, 4, dtype=torch.float64, generator=g) for _ in range(3))
     mask = (torch.arange(4) < 2).double()[None, None]
@@ -713,7 +728,7 @@ def check_matched_floor(floor: Callable[..., Any]) -> None:
     reference = np.column_stack([10_000 + np.arange(4), rng.normal(size=(4, 3))])
     styles, contents = np.tile([0, 1], 6), np.repeat([0, 1], 6)
     metric = _Recorder()
-    library = ("smlib.metrics.label_matched_indices", "smlib.metrics.matched_real_floor", "smlib.metrics.real_floor")
+    library = _FLOOR
     got = _pair(_run(floor, library, train.copy(), styles.copy(), contents.copy(), reference.copy(),
                      np.array([0, 1, 0, 1]), np.array([0, 0, 1, 1]), metric, 3, 5), "the matched floor")
     expect(len(metric.calls) == 3 and got[1] >= 0, "expected one metric call per repeat (3) and a std >= 0")
@@ -731,7 +746,7 @@ def check_new_variant(make_variant: Callable[..., dict]) -> None:
 
     data, classifiers = _study_inputs()
     out_dir = Path(tempfile.mkdtemp(prefix="smlib-variant-")) / "no_foot_skate"
-    metrics = _run(make_variant, ("smlib.ablation.run_ablation",), data, classifiers, out_dir,
+    metrics = _run(make_variant, _VARIANT, data, classifiers, out_dir,
                    ablation.BUDGETS["quick"], 3)
     expect(isinstance(metrics, dict), f"return the metrics dict of evaluate_model, got {type(metrics).__name__}")
     for name in ("config.json", "features.npz"):
@@ -765,7 +780,7 @@ def check_clip_predictions(predict: Callable[..., Any]) -> None:
     data, _ = _study_inputs()
     classifiers = _random_classifiers(data)
     clips = [data.clips[i][:60] for i in range(3)] + [data.clips[3][:20]]
-    got = _run(predict, ("smlib.evaluate.clip_predictions",), classifiers, [c.copy() for c in clips])
+    got = _run(predict, _PREDICTIONS, classifiers, [c.copy() for c in clips])
     expect(isinstance(got, (tuple, list)) and len(got) == 2, "return (content labels, style labels)")
     for labels, classes, what in ((got[0], 6, "content"), (got[1], 8, "style")):
         labels = _array(labels, f"{what} labels").reshape(-1)
@@ -780,7 +795,7 @@ def check_leave_style_out(leave_out: Callable[..., Any]) -> None:
     from smlib.data import load_dataset
     from smlib.xia import STYLES
 
-    library = ("smlib.data.PreparedData.from_clips", "smlib.data.prepare", "smlib.data.load_dataset")
+    library = _LEAVE_OUT
     data = load_dataset(progress=False)
     before = data.clip_split.copy()
     got = _run(leave_out, library, data, "old")

@@ -18,11 +18,13 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from course.checks import (VARIANT_RUNS, 
-    ExerciseError, _BOOTSTRAP_LIBRARY, _CONTACT_CLIPS, _DDIM, _EpsModel, _FID_LIBRARY, _RESBLOCK,
-    _Recorder, _SAMPLERS, _SCHEDULES, _SDEDIT, _TOTAL_LOSS, _TRAIN_STEP, _WINDOWING, _array,
-    _clip_positions, _grouped_set, _pair, _random_classifiers, _resblock_parameters, _run,
-    _study_inputs, _tiny_denoiser, _toy_styles, expect, expect_close, unavailable)
+from course.checks import (
+    _ACCELERATION, _array, _BOOTSTRAP_LIBRARY, _clip_positions, _CONTACT_CLIPS, _CONTACTS, _DDIM, _EMA,
+    _EMBEDDING, _EpsModel, ExerciseError, expect, expect_close, _FID_LIBRARY, _FLOOR, _FOOT_SKATE,
+    _grouped_set, _GUIDANCE, _HOLD_KNOWN, _LEAVE_OUT, _pair, _PRECONDITIONING, _PREDICTIONS, _QUAT_MUL,
+    _random_classifiers, _Recorder, _RESBLOCK, _resblock_parameters, _run, _SAMPLERS, _SCHEDULES,
+    _SDEDIT, _study_inputs, _tiny_denoiser, _TOTAL_LOSS, _toy_styles, _TRAIN_STEP, unavailable,
+    _VARIANT, VARIANT_RUNS, _WINDOWING)
 
 
 def check_schedules(schedule: Callable[[str, int], dict]) -> None:
@@ -121,7 +123,7 @@ def check_contacts(contacts: Callable[[np.ndarray], Any]) -> None:
                 step = positions[frame, joint] - positions[frame - 1, joint]
                 expected[frame, k] = float(step @ step < 0.05)
         expected[0] = expected[1]
-        got = _run(contacts, ("smlib.features.foot_contacts", "smlib.features.motion_to_features"), positions.copy())
+        got = _run(contacts, _CONTACTS, positions.copy())
         expect_close(got, expected, f"contacts of {name} ({T} frames; columns L ankle, L toe, R ankle, R toe)",
                      atol=1e-9, rtol=0)
 
@@ -136,7 +138,7 @@ def check_quat_mul(quat_mul: Callable[[np.ndarray, np.ndarray], Any]) -> None:
 
     rng = np.random.default_rng(3)
     a, b = rng.normal(size=(100, 4)), rng.normal(size=(100, 4))
-    switched = ("smlib.rotations.quat_mul",)
+    switched = _QUAT_MUL
     expect_close(_run(quat_mul, switched, a, b), np.einsum("nij,nj->ni", left_matrix(a), b), "quat_mul(a, b)")
     wide, narrow = rng.normal(size=(6, 1, 4)), rng.normal(size=(1, 5, 4))
     expected = np.einsum("...ij,...j->...i", left_matrix(np.broadcast_to(wide, (6, 5, 4))), np.broadcast_to(narrow, (6, 5, 4)))
@@ -223,7 +225,7 @@ def check_guided(guided: Callable[..., Any]) -> None:
     p_c, p_s, p_n = (rng.normal(size=(4, 3, 5)) for _ in range(3))
     for ws, wc in ((0.0, 0.0), (1.5, 0.0), (0.0, 2.0), (1.0, 3.0), (-0.5, 0.25)):
         expected = p_c + ws * (p_c - p_s) + wc * (p_c - p_n)
-        got = _run(guided, ("smlib.diffusion.ClassifierFreeGuidance", "smlib.diffusion.ClassifierFreeGuidance.forward"),
+        got = _run(guided, _GUIDANCE,
                    torch.tensor(p_c), torch.tensor(p_s), torch.tensor(p_n), ws, wc)
         expect_close(got, expected, f"guided(..., style_scale={ws}, content_scale={wc})", atol=1e-10)
 
@@ -287,7 +289,7 @@ def check_preconditioning(preconditioning: Callable[[Any, float], tuple[Any, Any
     ``b = sqrt(1 - alpha_bar)``, ``s = sigma_data``: ``c_in = 1 / sqrt(b^2 + a^2 s^2)``, ``c_skip = a s^2 c_in^2``,
     ``c_out = b s c_in``. With ``s = 1`` the estimate ``c_skip x_t - c_out v`` is exactly ``x0``."""
     alpha_bar = np.cumprod(1 - np.linspace(1e-4, 0.02, 1000))
-    switched = ("smlib.models.Denoiser.preconditioning", "smlib.models.Denoiser.loss_weight")
+    switched = _PRECONDITIONING
     a, b = np.sqrt(alpha_bar), np.sqrt(1 - alpha_bar)
     for s in (1.0, 0.5, 2.0):
         got = _run(preconditioning, switched, torch.tensor(alpha_bar), s)
@@ -313,7 +315,7 @@ def check_timestep_embedding(embedding: Callable[[Any, int], Any]) -> None:
         t = np.array([0, 1, 17, 500, 999])
         half = dim // 2
         angles = t[:, None] * 10000.0 ** (-np.arange(half) / half)[None]
-        got = _run(embedding, ("smlib.models.timestep_embedding",), torch.tensor(t), dim)
+        got = _run(embedding, _EMBEDDING, torch.tensor(t), dim)
         expect_close(got, np.concatenate([np.sin(angles), np.cos(angles)], 1), f"embedding(t, {dim})", atol=2e-4)
 
 
@@ -364,7 +366,7 @@ def check_acceleration_loss(acceleration_loss: Callable[..., Any]) -> None:
     """``acceleration_loss(x0_hat, target)`` -> Eq. 10 against the clip: the mean over every element of the
     squared difference of the second differences over time of ``x0_hat`` and ``target`` (``[B, C, T]``);
     ``target=None`` is Eq. 10 as printed (zero target). It must carry the gradient to ``x0_hat``."""
-    switched = ("smlib.losses.acceleration_loss", "smlib.losses.velocity_loss")
+    switched = _ACCELERATION
     rng = np.random.default_rng(10)
     for shape in ((2, 3, 10), (4, 5, 32), (1, 1, 3)):
         x, y = rng.normal(size=shape), rng.normal(size=shape)
@@ -392,7 +394,7 @@ def check_foot_skate(foot_skate: Callable[..., Any]) -> None:
     """``foot_skate(feet, contacts)`` -> the mean, over the steps (frame t-1 to t) where the clip has the
     foot down at both frames, of the squared horizontal (x, z) step of that contact joint.
     ``feet [B, T, 4, 3]`` world positions, ``contacts [B, 4, T]`` 0/1; no planted step: 0."""
-    switched = ("smlib.losses.foot_skate_loss", "smlib.postprocess.foot_skating")
+    switched = _FOOT_SKATE
     rng = np.random.default_rng(4)
     for B, T in ((2, 9), (3, 32), (1, 2)):
         feet = rng.normal(size=(B, T, 4, 3)) * np.array([1.0, 3.0, 0.5])  # the height moves most
@@ -418,7 +420,7 @@ def check_ema_decay(ema_decay: Callable[[int, float], float]) -> None:
     for decay in (0.5, 0.99, 0.999, 0.9999):
         for n in (0, 1, 2, 9, 10, 100, 1000, 8990, 8991, 89_990, 89_991, 10**6):
             expected = min(decay, (1.0 + n) / (10.0 + n))
-            got = _run(ema_decay, ("smlib.train.EMA", "smlib.train.EMA.update"), n, decay)
+            got = _run(ema_decay, _EMA, n, decay)
             expect_close(got, expected, f"ema_decay(n={n}, decay={decay})", atol=1e-12, rtol=1e-12)
 
 
@@ -573,8 +575,7 @@ def check_hold_known(hold_known: Callable[..., Any]) -> None:
     """``hold_known(x, known, mask, alpha_bar_s, noise)`` -> ``x`` with its known part (``mask`` 1,
     broadcasting) replaced by ``known`` noised to level s with Eq. 7 and the given ``noise``;
     ``alpha_bar_s=None`` means the clean end (``known`` itself)."""
-    switched = ("smlib.diffusion.Diffusion.q_sample", "smlib.diffusion.Diffusion.ddim_sample",
-                "smlib.diffusion.Diffusion.ddpm_sample")
+    switched = _HOLD_KNOWN
     rng = np.random.default_rng(9)
     cases = (((7, 2), np.array([[1.0, 0.0]])), ((3, 5, 8), (np.arange(8) < 3).astype(float)[None, None]),
              ((2, 4, 6), rng.integers(0, 2, size=(2, 4, 6)).astype(float)))
@@ -741,7 +742,7 @@ def check_matched_floor(floor: Callable[..., Any]) -> None:
     ref_labels = np.array(labels["ref"])[order["ref"]]
     train = np.column_stack([np.arange(len(train_labels)), rng.normal(size=(len(train_labels), 3))])
     reference = np.column_stack([10_000 + np.arange(len(ref_labels)), rng.normal(size=(len(ref_labels), 3))])
-    library = ("smlib.metrics.label_matched_indices", "smlib.metrics.matched_real_floor", "smlib.metrics.real_floor")
+    library = _FLOOR
     repeats = 6
     metric = _Recorder()
     got = _pair(_run(floor, library, train.copy(), train_labels[:, 0].copy(), train_labels[:, 1].copy(),
@@ -810,7 +811,7 @@ def check_new_variant(make_variant: Callable[..., dict]) -> None:
         out_dir, metrics = VARIANT_RUNS.pop(make_variant)
     else:
         out_dir = Path(tempfile.mkdtemp(prefix="smlib-variant-")) / "no_foot_skate"
-        metrics = _run(make_variant, ("smlib.ablation.run_ablation",), data, classifiers, out_dir, budget, steps)
+        metrics = _run(make_variant, _VARIANT, data, classifiers, out_dir, budget, steps)
     expect(isinstance(metrics, dict), f"return the metrics dict of evaluate_model, got {type(metrics).__name__}")
     expect((out_dir / "config.json").is_file(), "no config.json in out_dir: train the variant into out_dir")
     saved = _flatten(json.loads((out_dir / "config.json").read_text()))
@@ -922,7 +923,7 @@ def check_clip_predictions(predict: Callable[..., Any]) -> None:
               for i, c in enumerate(train)]
     clips.append(data.clips[0][:20])  # a clip of one window
     classifiers = _random_classifiers(data)
-    got = _run(predict, ("smlib.evaluate.clip_predictions",), classifiers, [c.copy() for c in clips])
+    got = _run(predict, _PREDICTIONS, classifiers, [c.copy() for c in clips])
     expect(isinstance(got, (tuple, list)) and len(got) == 2, "return (content labels, style labels)")
     counts = [len(make_windows(c)) for c in clips]
     x = classifier_input(classifiers.normalizer, np.concatenate([make_windows(c) for c in clips]))
@@ -949,7 +950,7 @@ def check_leave_style_out(leave_out: Callable[..., Any]) -> None:
     from smlib.windows import continuous_quaternion_signs, make_windows, padded_windows
     from smlib.xia import STYLES
 
-    library = ("smlib.data.PreparedData.from_clips", "smlib.data.prepare", "smlib.data.load_dataset")
+    library = _LEAVE_OUT
     for validation, style in ((False, "old"), (True, "proud")):
         data = load_dataset(progress=False, validation=validation)
         before = (data.clip_split.copy(), data.train.windows.copy(), data.heldout.clips.copy(),
