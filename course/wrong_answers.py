@@ -956,8 +956,9 @@ def no_work(check: Callable[..., None], dotted: str, call: Callable[..., Any] | 
     def default_argument(*args: Any, _library: Any = library, **kwargs: Any) -> Any:
         return adapt(_library, *args, **kwargs)
 
-    answers = {"an alias of the library function": (library if call is None else
-                                                   (lambda *a, **k: adapt(library, *a, **k)),),
+    alias = ("an alias of the library function" if call is None else
+             "the library function under another name, adapted to the exercise's signature")
+    answers = {alias: (library if call is None else (lambda *a, **k: adapt(library, *a, **k)),),
                "the library function in a default argument": (default_argument,),
                "functools.partial of the library function": (functools.partial(adapt, library),),
                "the library function in a closure": ((lambda f: lambda *a, **k: adapt(f, *a, **k))(library),)}
