@@ -2,8 +2,8 @@
 
 Pipeline (reference pipeline sections 1-4; each step lives in its own module):
 
-1. every BVH ``style_fileIndex_take.bvh`` becomes a whole clip of raw features ``[T, 132]``
-   (``smlib.features.motion_to_features`` at 30 fps);
+1. every BVH ``style_fileIndex_take.bvh`` becomes a whole clip of raw features ``[T, 132]`` at
+   30 fps (``smlib.clips.read_clip``, the reader editing and own-data training use too);
 2. the clips are split into held-out, (optionally) validation and training clips (``smlib.xia``);
 3. each clip is cut into overlapping 32-frame windows (``smlib.windows``);
 4. a ``Normalizer`` fit on the training windows only maps the 128 motion channels to z-scores
@@ -331,9 +331,9 @@ def _is_npz(src: Path) -> bool:
 
 
 def _read_features(src: Path, progress: bool) -> tuple[list[str], list[np.ndarray], str]:
-    """Features ``[T, 132]`` of every clip in a folder or zip, plus the inputs' hash."""
-    from smlib.bvh import read_bvh
-    from smlib.features import motion_to_features
+    """Features ``[T, 132]`` at 30 fps of every clip in a folder or zip (``clips.read_clip``: any
+    frame rate, joint names and bone lengths on the CMU topology), plus the inputs' hash."""
+    from smlib.clips import read_clip
 
     digest = hashlib.sha256()
     names, clips = [], []
@@ -348,12 +348,12 @@ def _read_features(src: Path, progress: bool) -> tuple[list[str], list[np.ndarra
             if name == LABELS_FILE:
                 continue
             if src.is_dir():
-                clips.append(motion_to_features(read_bvh(src / original.get(name, name)), downsample=4))
+                clips.append(read_clip(src / original.get(name, name)).features)
             else:  # the reader wants a file: unpack the zip member, blame the zip on error
                 path = Path(scratch) / name
                 path.write_bytes(content)
                 try:
-                    clips.append(motion_to_features(read_bvh(path), downsample=4))
+                    clips.append(read_clip(path).features)
                 except BVHError as error:
                     message = str(error).split(": ", 1)[-1]
                     raise BVHError(f"{src}:{name}", message, error.line) from None

@@ -33,10 +33,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from smlib.bvh import Motion, read_bvh
+from smlib.bvh import Motion
+from smlib.clips import read_clip
 from smlib.diffusion import DEFAULT_CLIP_X0, ClassifierFreeGuidance, Inpainting
 from smlib.errors import DataError, SmlibError
-from smlib.features import motion_to_features
 from smlib.layout import CONTACT_CHANNELS, GROUND_CHANNELS, N_FEATURES, ROOT_CHANNELS, YAW_CHANNEL
 from smlib.normalize import _wrap_angle
 from smlib.recipe import FINAL_TIMESTEP
@@ -53,28 +53,20 @@ def load_clip(clip: Any) -> tuple[np.ndarray, int | None, int | None]:
     """Raw features ``[T, 132]`` at 30 fps of a BVH path, a ``Motion`` or a feature array, with the
     style and content labels its file name tells (None when it does not).
 
-    A BVH file must exist and be on the 31-joint CMU skeleton of the Xia data, at 30 fps or a
-    whole multiple of it (120 fps files keep every 4th frame); another rate is refused.
+    BVH files and ``Motion`` objects go through ``clips.read_clip``, the reader ``smlib prepare``
+    uses: any rate from 24 fps (a whole multiple of 30 keeps every n-th frame, another rate is
+    resampled), joints by name or CMU alias, a rest-pose first frame dropped, the root path
+    retargeted by leg length. Feature arrays are taken as they are.
     """
     style = content = None
-    where = str(clip) if isinstance(clip, (str, Path)) else "the clip"
     if isinstance(clip, (str, Path)):
-        path = Path(clip)
-        if not path.is_file():
-            raise DataError(f"{path}: no such file (expected a BVH file on the 31-joint CMU skeleton)")
         try:
-            name = parse_clip_name(path)
+            name = parse_clip_name(Path(clip))
             style, content = name.style_label, name.content_label
         except DataError:
             pass
-        clip = read_bvh(path)
-    if isinstance(clip, Motion):  # motion_to_features names the joints expected on another skeleton
-        ratio = (1 / 30) / clip.frame_time
-        step = round(ratio)
-        if step < 1 or abs(ratio - step) > 0.02 * step:
-            raise DataError(f"{where}: frame time {clip.frame_time:.6g} s "
-                            f"({1 / clip.frame_time:.4g} fps); expected 30 fps or a whole multiple of it (60, 120)")
-        return motion_to_features(clip, downsample=step), style, content
+    if isinstance(clip, (str, Path, Motion)):
+        return read_clip(clip).features, style, content
     features = clip.detach().cpu().numpy() if isinstance(clip, torch.Tensor) else np.asarray(clip, np.float64)
     if features.ndim != 2 or features.shape[1] != N_FEATURES:
         raise SmlibError(f"expected a BVH path, a Motion or features [T, {N_FEATURES}]; got shape {features.shape}")
@@ -169,7 +161,8 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
     """Re-style one real clip (of any length) into every style in ``style``: ``[len(style), T, 132]``.
 
     Args:
-        clip: a BVH path (120 fps Xia files are downsampled to 30 fps), a ``Motion`` or features ``[T, 132]``.
+        clip: a BVH path or a ``Motion`` (read by ``clips.read_clip``: any rate, CMU names, any bone
+            lengths) or features ``[T, 132]`` at 30 fps.
         style: the target style(s): names, ids or ``"all"``.
         t0: how far into the chain, a fraction in [0, 1]: 0 keeps the pose, 1 regenerates it.
         method: ``"sdedit"`` (noise the clip to ``t0`` with fresh noise, then DDIM-denoise under

@@ -130,6 +130,21 @@ def test_prepare_a_real_folder_and_its_zip_agree(small_folder, tmp_path):
     assert np.array_equal(again.heldout.windows, data.heldout.windows)
 
 
+def test_a_30_fps_folder_prepares_to_the_frames_of_its_120_fps_original(small_folder, tmp_path):
+    from smlib.bvh import read_bvh, write_bvh
+
+    folder = tmp_path / "at30"
+    folder.mkdir()
+    for path in sorted(small_folder.glob("*.bvh")):
+        write_bvh(folder / path.name, read_bvh(path).downsample(4))
+    original, at_30 = D.prepare(small_folder, progress=False), D.prepare(folder, progress=False)
+    assert at_30.clip_names == original.clip_names
+    assert [len(c) for c in at_30.clips] == [len(c) for c in original.clips]
+    assert len(at_30.train) == len(original.train) and len(at_30.heldout) == len(original.heldout)
+    for a, b in zip(at_30.clips, original.clips):
+        np.testing.assert_allclose(a, b, atol=1e-4)
+
+
 def test_load_dataset_caches_and_rebuilds_on_changed_inputs(small_folder, tmp_path):
     folder = tmp_path / "bvh"
     shutil.copytree(small_folder, folder)
@@ -248,7 +263,7 @@ def test_a_clip_on_another_skeleton_names_the_joints_expected(small_folder, tmp_
     folder = tmp_path / "other"
     folder.mkdir()
     (folder / "angry_13_000.bvh").write_text(text)
-    with pytest.raises(DataError, match=r"joint 2 is 'LeftThigh'.*Hips, LHipJoint, LeftUpLeg"):
+    with pytest.raises(BVHError, match=r"angry_13_000.bvh: not the CMU topology .* lacks the joints LeftUpLeg"):
         D.prepare(folder, progress=False)
 
 

@@ -6,12 +6,14 @@ Whether a trained model's transfers and edits are any good is measured by ``smli
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
 
 from smlib import editing
-from smlib.bvh import read_bvh
+from smlib.bvh import read_bvh, write_bvh
 from smlib.errors import DataError, SmlibError
 from smlib.normalize import Normalizer
 from smlib.windows import make_windows
@@ -31,7 +33,7 @@ def test_load_clip_names_a_missing_file_and_another_skeleton(tmp_path, bvh_dir):
         editing.load_clip(tmp_path / "nothing.bvh")
     motion = read_bvh(bvh_dir / SOURCE)
     motion.joint_names[3] = "LeftKnee"
-    with pytest.raises(DataError, match="31-joint CMU skeleton.*Hips, LHipJoint, LeftUpLeg, LeftLeg"):
+    with pytest.raises(DataError, match="the clip: not the CMU topology .* lacks the joints LeftLeg"):
         editing.load_clip(motion)
     features, style, content = editing.load_clip(bvh_dir / SOURCE)
     assert features.shape == (82, 132) and (style, content) == (3, 0)
@@ -210,13 +212,27 @@ def test_join_roots_turns_the_generated_path_to_the_sources_facing():
     np.testing.assert_allclose(out[0, :, 3], 0.0, atol=1e-9)
 
 
-def test_load_clip_refuses_a_frame_rate_that_is_not_a_multiple_of_30(tmp_path, bvh_dir):
+def test_load_clip_resamples_25_fps_and_refuses_a_rate_below_24(tmp_path, bvh_dir):
     text = (bvh_dir / SOURCE).read_text()
-    odd = tmp_path / "odd.bvh"
-    odd.write_text(text.replace("Frame Time: 0.008333", "Frame Time: 0.04"))
-    assert "Frame Time: 0.04" in odd.read_text()
-    with pytest.raises(DataError, match="odd.bvh: frame time 0.04 s .25 fps.; expected 30 fps"):
-        editing.load_clip(odd)
+    assert "Frame Time: 0.008333" in text
+    pal, slow = tmp_path / "pal.bvh", tmp_path / "slow.bvh"
+    pal.write_text(text.replace("Frame Time: 0.008333", "Frame Time: 0.04"))
+    slow.write_text(text.replace("Frame Time: 0.008333", "Frame Time: 0.05"))
+    frames = int(re.search(r"Frames:\s*(\d+)", text).group(1))
+    features, _, _ = editing.load_clip(pal)  # 25 fps: 30-fps times over the same duration
+    assert len(features) == (frames - 1) * 30 // 25 + 1
+    with pytest.raises(SmlibError, match="slow.bvh: Frame Time 0.05 s is 20 fps; expected at least 24 fps"):
+        editing.load_clip(slow)
+
+
+def test_a_30_fps_and_a_120_fps_clip_give_the_same_frames_here_and_in_prepare(tmp_path, bvh_dir):
+    motion = read_bvh(bvh_dir / SOURCE)
+    at_30 = tmp_path / SOURCE
+    write_bvh(at_30, motion.downsample(4))
+    fast, _, _ = editing.load_clip(bvh_dir / SOURCE)
+    slow, style, content = editing.load_clip(at_30)
+    assert fast.shape == slow.shape == (82, 132) and (style, content) == (3, 0)
+    np.testing.assert_allclose(slow, fast, atol=1e-4)
 
 
 def test_read_path_reads_a_csv_without_a_header_and_names_a_nan_row(tmp_path):
