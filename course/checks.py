@@ -211,7 +211,7 @@ _CONTACT_CLIPS = ("neutral_01_000", "angry_13_000", "old_16_000", "sexy_22_000")
 
 _SAMPLERS = ("smlib.diffusion.Diffusion.q_posterior", "smlib.diffusion.Diffusion.ddpm_step",
              "smlib.diffusion.Diffusion.ddpm_sample", "smlib.diffusion.Diffusion.ddim_step",
-             "smlib.diffusion.Diffusion.ddim_sample", "smlib.diffusion.Diffusion.style_transfer",
+             "smlib.diffusion.Diffusion.ddim_sample", "smlib.editing.style_transfer",
              "smlib.diffusion.Diffusion.predict_x0", "smlib.diffusion.Diffusion.convert",
              "smlib.diffusion.to_x0_eps")
 
@@ -282,7 +282,7 @@ _TRAIN_STEP = ("smlib.train.loss_terms", "smlib.train.EMA", "smlib.train.EMA.upd
 
 _DDIM = ("smlib.diffusion.Diffusion.ddim_step", "smlib.diffusion.Diffusion.ddpm_step", "smlib.diffusion.to_x0_eps",
          "smlib.diffusion.from_x0", "smlib.diffusion.Diffusion.predict_eps", "smlib.diffusion.Diffusion.convert")
-_SDEDIT = ("smlib.diffusion.Diffusion.ddim_step", "smlib.diffusion.Diffusion.style_transfer",
+_SDEDIT = ("smlib.diffusion.Diffusion.ddim_step", "smlib.editing.style_transfer",
            "smlib.diffusion.Diffusion.ddim_sample",
            "smlib.diffusion.Diffusion.q_sample", "smlib.diffusion.Diffusion.ddim_invert",
            "smlib.diffusion.Diffusion.timestep_grid",

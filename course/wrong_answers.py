@@ -610,8 +610,10 @@ def _nb06_sdedit(model, x0, t0, sampling_steps, alpha_bar, noise, *, start_rule=
 
 
 def _nb06_library_sdedit(model, x0, t0, sampling_steps, alpha_bar, noise, **cond):
-    return model.diffusion.style_transfer(model, x0, t0, sampling_steps=sampling_steps, noise=noise, clip_x0=None,
-                                          **cond).x0
+    from smlib.editing import style_transfer
+
+    return style_transfer(model.diffusion, model, x0, t0, sampling_steps=sampling_steps, noise=noise, clip_x0=None,
+                          **cond).x0
 
 
 register(exercises.check_sdedit,

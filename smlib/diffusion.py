@@ -1,5 +1,5 @@
 """Denoising diffusion: noise schedules, the forward process, one DDPM or DDIM step, the samplers,
-classifier-free guidance, inpainting and style transfer.
+classifier-free guidance and inpainting (style transfer on top of them: ``smlib.editing``).
 
 Notation (paper Eqs. 2, 3, 7, 8; Ho et al. 2020): the chain has ``num_timesteps`` steps,
 ``t = 0 .. num_timesteps - 1``; ``alpha_t = 1 - beta_t``; ``alpha_bar_t = prod_{s<=t} alpha_s``.
@@ -566,44 +566,6 @@ class Diffusion:
                 x_t = a * x0_hat + b * eps_hat
             x_s, alpha_bar_s = x_t, self._alpha_bar[t]
         return x_s
-
-    @torch.no_grad()
-    def style_transfer(self, model: Any, x0: Tensor, t0: float | int = 0.5, *, sampler: str = "ddim",
-                       sampling_steps: int = 50, eta: float = 0.0, source: dict[str, Any] | None = None,
-                       refine: int = 0, noise: Tensor | None = None, generator: torch.Generator | None = None,
-                       clip_x0: ClipX0 = DEFAULT_CLIP_X0, inpaint: Inpainting | None = None, progress: bool = False,
-                       callback: Callback | None = None, **cond: Any) -> SampleResult:
-        """Re-style real clips ``x0`` by denoising them under new labels ``cond`` (e.g. ``style=``, ``content=``).
-
-        SDEdit (Meng et al. 2021): noise ``x0`` to the level ``t0`` (a fraction of the chain in
-        [0, 1], or an int timestep) with Eq. 7, then denoise from there with ``sampler``. Larger
-        ``t0`` keeps less of the source. ``sampling_steps`` counts DDIM steps over the *whole*
-        chain, so a partial chain takes proportionally fewer; DDPM always walks every step from ``t0``.
-
-        With ``source`` (the source clip's labels, e.g. ``dict(style=s, content=c)``) the clip is
-        instead DDIM-inverted under the source labels up to ``t0`` (deterministic, ``sampler="ddim"``)
-        and regenerated under the target labels: with ``t0=1.0`` and the same labels it reconstructs
-        (``refine`` as in ``ddim_invert``). One clip ``x0 [1, D, T]`` with labels for B rows is
-        inverted once and regenerated B times (the inversion is deterministic, so B copies would
-        only repeat it). Taught in notebooks/06, section 5.
-        """
-        start = self.start_step(t0)
-        if sampler == "ddpm":
-            if source is not None:
-                raise SmlibError("inversion-based transfer (source=...) needs sampler='ddim'")
-            x_t = self.q_sample(x0, start, noise, generator)
-            return self._ddpm_loop(model, x_t, start, "beta", clip_x0, generator, progress, callback, cond, inpaint)
-        if sampler != "ddim":
-            raise SmlibError(f"sampler must be 'ddim' or 'ddpm', got {sampler!r}")
-        grid = self.timestep_grid(max(1, round(sampling_steps * (start + 1) / self.num_timesteps)), start)
-        if source is not None:
-            x_t = self.ddim_invert(model, x0, timesteps=grid, refine=refine, progress=progress, **source)
-            rows = next((len(v) for v in cond.values() if isinstance(v, Tensor) and v.dim() == 1), len(x_t))
-            if len(x_t) == 1 and rows > 1:
-                x_t = x_t.expand(rows, *x_t.shape[1:]).contiguous()
-        else:
-            x_t = self.q_sample(x0, start, noise, generator)
-        return self._ddim_loop(model, x_t, grid, eta, clip_x0, generator, progress, callback, cond, inpaint)
 
 
 # --------------------------------------------------------------------------- guidance

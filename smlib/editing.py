@@ -35,7 +35,9 @@ from torch import Tensor, nn
 
 from smlib.bvh import Motion
 from smlib.clips import read_clip
-from smlib.diffusion import DEFAULT_CLIP_X0, ClassifierFreeGuidance, Inpainting
+from smlib.diffusion import (
+    DEFAULT_CLIP_X0, Callback, ClassifierFreeGuidance, ClipX0, Diffusion, Inpainting, SampleResult,
+)
 from smlib.errors import DataError, SmlibError
 from smlib.layout import CONTACT_CHANNELS, GROUND_CHANNELS, N_FEATURES, ROOT_CHANNELS, YAW_CHANNEL
 from smlib.normalize import _wrap_angle
@@ -153,6 +155,47 @@ def path_steps(run: Run, root: np.ndarray) -> Tensor:
 
 # ----------------------------------------------------------------------------------- transfer
 @torch.no_grad()
+def style_transfer(diffusion: Diffusion, model: Any, x0: Tensor, t0: float | int = 0.5, *, sampler: str = "ddim",
+                   sampling_steps: int = 50, eta: float = 0.0, source: dict[str, Any] | None = None,
+                   refine: int = 0, noise: Tensor | None = None, generator: torch.Generator | None = None,
+                   clip_x0: ClipX0 = DEFAULT_CLIP_X0, inpaint: Inpainting | None = None, progress: bool = False,
+                   callback: Callback | None = None, **cond: Any) -> SampleResult:
+    """Re-style real samples ``x0 [B, D, T]`` by denoising them under new labels ``cond`` (e.g. ``style=``, ``content=``).
+
+    SDEdit (Meng et al. 2021): noise ``x0`` to the level ``t0`` (a fraction of the chain in
+    [0, 1], or an int timestep) with Eq. 7, then denoise from there with ``sampler``. Larger
+    ``t0`` keeps less of the source. ``sampling_steps`` counts DDIM steps over the *whole*
+    chain, so a partial chain takes proportionally fewer; DDPM always walks every step from ``t0``.
+
+    With ``source`` (the source's labels, e.g. ``dict(style=s, content=c)``) the sample is
+    instead DDIM-inverted under the source labels up to ``t0`` (deterministic, ``sampler="ddim"``)
+    and regenerated under the target labels: with ``t0=1.0`` and the same labels it reconstructs
+    (``refine`` as in ``Diffusion.ddim_invert``). One sample ``x0 [1, D, T]`` with labels for B
+    rows is inverted once and regenerated B times (the inversion is deterministic, so B copies
+    would only repeat it). ``transfer`` does this for a clip with a trained run. Taught in
+    notebooks/06, section 5.
+    """
+    start = diffusion.start_step(t0)
+    if sampler == "ddpm":
+        if source is not None:
+            raise SmlibError("inversion-based transfer (source=...) needs sampler='ddim'")
+        x_t = diffusion.q_sample(x0, start, noise, generator)
+        return diffusion._ddpm_loop(model, x_t, start, "beta", clip_x0, generator, progress, callback, cond, inpaint)
+    if sampler != "ddim":
+        raise SmlibError(f"sampler must be 'ddim' or 'ddpm', got {sampler!r}")
+    grid = diffusion.timestep_grid(max(1, round(sampling_steps * (start + 1) / diffusion.num_timesteps)), start)
+    if source is not None:
+        x_t = diffusion.ddim_invert(model, x0, timesteps=grid, refine=refine, progress=progress, **source)
+        rows = next((len(v) for v in cond.values() if isinstance(v, Tensor) and v.dim() == 1), len(x_t))
+        if len(x_t) == 1 and rows > 1:
+            x_t = x_t.expand(rows, *x_t.shape[1:]).contiguous()
+    else:
+        x_t = diffusion.q_sample(x0, start, noise, generator)
+    return diffusion.ddim_sample(model, x_T=x_t, timesteps=grid, eta=eta, generator=generator, clip_x0=clip_x0,
+                                 inpaint=inpaint, progress=progress, callback=callback, **cond)
+
+
+@torch.no_grad()
 def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = "sdedit",
              content: str | int | None = None, source_style: str | int | None = None,
              source_content: str | int | None = None, sampling_steps: int = 50, guidance: float = 0.0,
@@ -205,8 +248,8 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
     noise = torch.randn((B, *x0.shape[1:]), generator=torch.Generator().manual_seed(int(seed))).to(device)
     target = path_steps(run, root_of(features)[None]) if root_guidance else None  # [1, 4, T-1]: every row's
     model = _model(run, guidance, target, root_guidance)
-    result = run.diffusion.style_transfer(model, x0, t0, sampler="ddim", sampling_steps=sampling_steps,
-                                          source=source, noise=noise, clip_x0=clip_x0, **cond)
+    result = style_transfer(run.diffusion, model, x0, t0, sampler="ddim", sampling_steps=sampling_steps,
+                            source=source, noise=noise, clip_x0=clip_x0, **cond)
     out = run.decode(result)
     if keep_root:
         out = with_root(out, np.repeat(root_of(features)[None], B, 0))

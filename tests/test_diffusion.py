@@ -370,57 +370,6 @@ def test_drop_labels():
     assert torch.equal(drop_labels(style, content, 0.1, 0.3, seeded(31), NULL_STYLE, NULL_CONTENT)[0], s)
 
 
-# --------------------------------------------------------------------------- style transfer
-
-
-def test_sdedit_moves_from_the_source_to_the_target_as_t0_grows(diffusion, labelled):
-    zeros, ones = torch.zeros(1000, dtype=torch.long), torch.ones(1000, dtype=torch.long)
-    source = labelled.sample(1000, seeded(32), style=zeros, content=zeros)
-    kept = diffusion.style_transfer(labelled, source, 0.05, generator=seeded(33), style=zeros, content=zeros).x0
-    assert (kept - source).abs().mean().item() < 0.15  # same labels, little noise: the clip survives
-    x_means = [diffusion.style_transfer(labelled, source, t0, generator=seeded(33), style=ones, content=zeros).x0[:, 0].mean().item()
-               for t0 in (0.05, 0.3, 0.6, 1.0)]
-    assert x_means == sorted(x_means) and x_means[0] < -1.5 and x_means[-1] == pytest.approx(2.0, abs=0.06)
-    ddpm = diffusion.style_transfer(labelled, source[:300], 0.6, sampler="ddpm", generator=seeded(34),
-                                    style=ones[:300], content=zeros[:300])
-    assert len(ddpm.timesteps) == diffusion.start_step(0.6) + 1 == 600
-    assert 1.5 < ddpm.x0[:, 0].mean().item() < x_means[-1]  # some of the source survives t0 = 0.6
-    assert len(diffusion.style_transfer(labelled, source, 0.5, sampling_steps=50, style=ones, content=zeros).timesteps) == 25
-
-
-def test_inversion_transfer_moves_the_clip_to_the_target_style(diffusion, labelled):
-    style0, content0 = torch.zeros(300, dtype=torch.long), torch.zeros(300, dtype=torch.long)
-    x0 = labelled.sample(300, seeded(35), style=style0, content=content0)
-    source = dict(style=style0, content=content0)
-    same = diffusion.style_transfer(labelled, x0, 1.0, sampling_steps=200, source=source, **source).x0
-    assert (same - x0).abs().max().item() < 0.1
-    # each label pair picks one Gaussian, and DDIM moves every Gaussian's points alike, so with an
-    # exact inversion (refine) the transfer is one shift by the change of mean (less a sliver: the
-    # sqrt(alpha_bar_T) * mean signal left in x_T)
-    target = dict(style=torch.ones(300, dtype=torch.long), content=content0)
-    moved = diffusion.style_transfer(labelled, x0, 1.0, sampling_steps=100, source=source, refine=2, **target).x0
-    shift = moved - x0
-    assert shift.std(0).max().item() < 1e-3
-    np.testing.assert_allclose(shift.mean(0).numpy(), [4.0, 0.0], atol=0.02)
-    half = diffusion.style_transfer(labelled, x0, 0.5, sampling_steps=100, source=source, refine=2, **target).x0 - x0
-    assert half.std(0).max().item() < 1e-3 and 2.0 < half[:, 0].mean().item() < shift[:, 0].mean().item()
-
-
-def test_one_clip_is_inverted_once_and_regenerated_for_every_target_row(diffusion, labelled):
-    x0 = labelled.sample(1, seeded(36), style=torch.tensor([0]), content=torch.tensor([0]))
-    source = dict(style=torch.tensor([0]), content=torch.tensor([0]))
-    targets = dict(style=torch.tensor([0, 1, 1]), content=torch.tensor([0, 0, 1]))
-    calls = []
-    counting = lambda x, t, **cond: calls.append(len(x)) or labelled(x, t, **cond)  # noqa: E731
-    counting.prediction = labelled.prediction
-    once = diffusion.style_transfer(counting, x0, 0.5, sampling_steps=20, source=source, **targets).x0
-    inversion_calls = calls[: calls.index(3)]
-    assert inversion_calls and set(inversion_calls) == {1}  # the inversion ran on the one clip
-    copies = diffusion.style_transfer(labelled, x0.expand(3, -1), 0.5, sampling_steps=20,
-                                      source={k: v.expand(3) for k, v in source.items()}, **targets).x0
-    torch.testing.assert_close(once, copies)
-
-
 # --------------------------------------------------------------------------- bad input
 
 
@@ -433,8 +382,6 @@ def test_bad_input_raises_clear_errors(diffusion, mixture_1d):
         diffusion.q_sample(torch.zeros(2, 1), torch.tensor([0, 1000]))
     with pytest.raises(SmlibError, match="clip_x0"):
         diffusion.ddim_sample(mixture_1d, (2, 1), sampling_steps=2, clip_x0="yes")
-    with pytest.raises(SmlibError, match="t0"):
-        diffusion.style_transfer(mixture_1d, torch.zeros(2, 1), 1.5)
     with pytest.raises(SmlibError, match="shape"):
         diffusion.ddim_sample(lambda x, t: torch.zeros(3), (2, 1), sampling_steps=2)
     with pytest.raises(SmlibError, match="no 'eps'"):
