@@ -48,6 +48,10 @@ from smlib.xia import CONTENTS, STYLES, parse_clip_name, parse_labels
 METHODS = ("sdedit", "inversion")
 #: Channels of the local root steps the guidance matches: forward, left and the turn (not the height).
 GUIDED_STEPS = (0, 2, 3)
+#: Window and overlap (frames) of long clips, generated (``generate_long``) or transferred (``transfer``).
+LONG_WINDOW, LONG_OVERLAP = 64, 16
+#: Frames over which a join's correction fades out (``smooth_joins``; decision D16, on validation).
+JOIN_SPAN = 16
 
 
 # ----------------------------------------------------------------------------------- clips in
@@ -200,8 +204,15 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
              content: str | int | None = None, source_style: str | int | None = None,
              source_content: str | int | None = None, sampling_steps: int = 50, guidance: float = 0.0,
              keep_root: bool = True, root_guidance: float = 0.0, keep_contacts: bool = False, seed: int = 0,
+             window: int = LONG_WINDOW, overlap: int = LONG_OVERLAP, join_span: int = JOIN_SPAN,
              clip_x0: Any = DEFAULT_CLIP_X0) -> np.ndarray:
     """Re-style one real clip (of any length) into every style in ``style``: ``[len(style), T, 132]``.
+
+    A clip longer than ``window`` frames is transferred in overlapping windows of about that
+    length, as ``generate_long`` generates: each window's first ``overlap`` frames are held to
+    the previous window's result (``Inpainting``) and the join is smoothed (``smooth_joins``), so
+    the model never sees a span much longer than it was trained on and a long take keeps its
+    timing like a short one.
 
     Args:
         clip: a BVH path or a ``Motion`` (read by ``clips.read_clip``: any rate, CMU names, any bone
@@ -247,10 +258,29 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
         x0 = x0.expand(B, -1, -1).contiguous()
     noise = torch.randn((B, *x0.shape[1:]), generator=torch.Generator().manual_seed(int(seed))).to(device)
     target = path_steps(run, root_of(features)[None]) if root_guidance else None  # [1, 4, T-1]: every row's
-    model = _model(run, guidance, target, root_guidance)
-    result = style_transfer(run.diffusion, model, x0, t0, sampler="ddim", sampling_steps=sampling_steps,
-                            source=source, noise=noise, clip_x0=clip_x0, **cond)
-    out = run.decode(result)
+    pieces, starts = [], transfer_windows(len(features), window, overlap, 2 * run.config.model.time_multiple)
+    for k, (start, stop) in enumerate(starts):
+        frames = slice(start, stop)
+        inpaint = None
+        if k:  # the frames this window shares with the clip so far are known: the previous result's
+            held = starts[k - 1][1] - start
+            known = torch.zeros((B, x0.shape[1], stop - start), dtype=x0.dtype, device=device)
+            known[..., :held] = previous[..., start - starts[k - 1][0]:]
+            inpaint = Inpainting(known, _frame_mask(stop - start, held, 0, known))
+        window_target = None if target is None else target[..., start:stop - 1]
+        model = _model(run, guidance, window_target, root_guidance)
+        result = style_transfer(run.diffusion, model, x0[..., frames], t0, sampler="ddim",
+                                sampling_steps=sampling_steps, source=source, noise=noise[..., frames],
+                                inpaint=inpaint, clip_x0=clip_x0, **cond)
+        if inpaint is not None:
+            result.x0 = smooth_joins(result.x0, inpaint.mask, join_span)
+        raw = run.decode(result)
+        if not pieces:
+            pieces.append(raw)
+        else:
+            pieces.append(_join_window(pieces, raw, held, join_span))
+        previous = result.x0
+    out = np.concatenate(pieces, axis=1)
     if keep_root:
         out = with_root(out, np.repeat(root_of(features)[None], B, 0))
     if keep_contacts:
@@ -369,10 +399,6 @@ def follow_path(run: Run, path: Any, style: Any = "neutral", content: Any = "wal
 
 
 # ----------------------------------------------------------------------------------- joins
-#: Frames over which a join's correction fades out (``smooth_joins``; decision D16, on validation).
-JOIN_SPAN = 16
-
-
 def _fade(n: int, span: int, like: Tensor) -> Tensor:
     """``1 - smoothstep(j / span)`` for ``j = 1..n``: 1 at the join, 0 from ``span`` frames on."""
     u = (torch.arange(1, n + 1, dtype=like.dtype, device=like.device) / span).clamp(max=1)
@@ -515,6 +541,38 @@ def inbetween(run: Run, clip: Any, keep_start: int, keep_end: int, style: Any = 
 
 
 # ----------------------------------------------------------------------------------- long clips
+def transfer_windows(n_frames: int, window: int = LONG_WINDOW, overlap: int = LONG_OVERLAP,
+                     shortest: int = 1) -> list[tuple[int, int]]:
+    """``(start, stop)`` frames of the windows a clip of ``n_frames`` is transferred in.
+
+    One window when the clip is at most ``window`` long; else windows of ``window`` frames, each
+    starting ``overlap`` frames before the previous one's end, the last one ending on the clip's
+    last frame and at least ``shortest`` long (it then overlaps its neighbour by more).
+    """
+    if not 0 < overlap < window:
+        raise SmlibError(f"overlap={overlap}; expected 0 < overlap < window ({window})")
+    if n_frames <= window:
+        return [(0, n_frames)]
+    spans, stop = [(0, window)], window
+    while stop < n_frames:
+        start = stop - overlap
+        stop = min(start + window, n_frames)
+        start = min(start, max(stop - shortest, 0))
+        spans.append((start, stop))
+    return spans
+
+
+def _join_window(pieces: list[np.ndarray], raw: np.ndarray, overlap: int, join_span: int) -> np.ndarray:
+    """The new frames of a window ``raw [B, L, 132]`` whose first ``overlap`` frames repeat the clip so
+    far's last: its root continued from the clip's (``_continue_root``) and smoothed across the join."""
+    joined = _continue_root(pieces, raw, overlap)
+    before = np.concatenate(pieces, axis=1)[:, -overlap:]
+    root = np.concatenate([root_of(before), root_of(joined)[:, overlap:]], axis=1)
+    known = np.r_[np.ones(overlap), np.zeros(raw.shape[1] - overlap)]
+    joined[:, overlap:, ROOT_CHANNELS] = smooth_root_joins(root, known, join_span)[:, overlap:]
+    return joined[:, overlap:]
+
+
 @dataclass
 class LongClip:
     """What ``generate_long`` returns: the clips and where the windows were joined."""
@@ -524,8 +582,8 @@ class LongClip:
 
 
 @torch.no_grad()
-def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int = 1, window: int = 64,
-                  overlap: int = 16, sampling_steps: int = 50, resample: int = 0, seed: int = 0,
+def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int = 1, window: int = LONG_WINDOW,
+                  overlap: int = LONG_OVERLAP, sampling_steps: int = 50, resample: int = 0, seed: int = 0,
                   trim: int = 4, join_span: int = JOIN_SPAN, final_timestep: int = FINAL_TIMESTEP,
                   clip_x0: Any = DEFAULT_CLIP_X0) -> LongClip:
     """Clips of any length by outpainting: ``window``-frame pieces, each one's first ``overlap``
@@ -572,12 +630,7 @@ def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int =
             pieces.append(raw[:, :keep])
             done = keep
         else:
-            joined = _continue_root(pieces, raw, overlap)
-            before = np.concatenate(pieces, axis=1)[:, -overlap:]
-            root = np.concatenate([root_of(before), root_of(joined)[:, overlap:]], axis=1)
-            known = np.r_[np.ones(overlap), np.zeros(length - overlap)]
-            joined[:, overlap:, ROOT_CHANNELS] = smooth_root_joins(root, known, join_span)[:, overlap:]
-            pieces.append(joined[:, overlap:keep])
+            pieces.append(_join_window(pieces, raw[:, :keep], overlap, join_span))
             seams.append(done)
             done += keep - overlap
         previous = result.x0[..., :keep]

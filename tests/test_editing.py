@@ -329,3 +329,37 @@ def test_style_transfer_names_a_bad_t0_and_sampler(diffusion, labelled):
     with pytest.raises(SmlibError, match="sampler must be 'ddim' or 'ddpm', got 'euler'"):
         style_transfer(diffusion, labelled, torch.zeros(2, 2), 0.5, sampler="euler")
 
+
+
+# ----------------------------------------------------------------------------------- long transfers
+
+
+def test_transfer_windows_cover_the_clip_with_the_overlap():
+    assert editing.transfer_windows(64, 64, 16) == [(0, 64)]
+    assert editing.transfer_windows(150, 64, 16) == [(0, 64), (48, 112), (96, 150)]
+    assert editing.transfer_windows(118, 64, 16, shortest=32) == [(0, 64), (48, 112), (86, 118)]
+    with pytest.raises(SmlibError, match="overlap=64"):
+        editing.transfer_windows(100, 64, 64)
+
+
+def test_a_long_clip_is_transferred_in_windows_the_model_was_built_for(run, clips, monkeypatch):
+    source = np.concatenate([clips["neutral_01_000"], clips["old_13_000"], clips["angry_18_000"]])
+    lengths = []
+    forward = type(run.model).forward
+
+    def recording(self, x_t, t, **cond):
+        lengths.append(x_t.shape[-1])
+        return forward(self, x_t, t, **cond)
+
+    monkeypatch.setattr(type(run.model), "forward", recording)
+    out = editing.transfer(run, source, ["old", "proud"], 0.5, content="walk", source_style="neutral",
+                           sampling_steps=4, window=48, overlap=12)
+    T = len(source)
+    assert out.shape == (2, T, 132) and np.isfinite(out).all()
+    spans = editing.transfer_windows(T, 48, 12, 2 * run.config.model.time_multiple)
+    assert len(spans) > 3 and max(lengths) == 48 and sorted(set(lengths)) == sorted({b - a for a, b in spans})
+    for channel in (124, 126, 127):  # the path and facing of the whole take are kept
+        assert np.array_equal(out[:, :, channel], np.broadcast_to(source[:, channel], (2, T)))
+    lengths.clear()
+    whole = editing.transfer(run, source, "old", 0.5, content="walk", sampling_steps=4, window=T)
+    assert set(lengths) == {T} and whole.shape == (1, T, 132)
