@@ -41,6 +41,7 @@ from smlib.diffusion import (
 from smlib.errors import DataError, SmlibError
 from smlib.layout import CONTACT_CHANNELS, GROUND_CHANNELS, N_FEATURES, ROOT_CHANNELS, YAW_CHANNEL
 from smlib.normalize import _wrap_angle
+from smlib.postprocess import place_on_floor
 from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run
 from smlib.xia import CONTENTS, STYLES, parse_clip_name, parse_labels
@@ -205,7 +206,7 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
              source_content: str | int | None = None, sampling_steps: int = 50, guidance: float = 0.0,
              keep_root: bool = True, root_guidance: float = 0.0, keep_contacts: bool = False, seed: int = 0,
              window: int = LONG_WINDOW, overlap: int = LONG_OVERLAP, join_span: int = JOIN_SPAN,
-             clip_x0: Any = DEFAULT_CLIP_X0) -> np.ndarray:
+             clip_x0: Any = DEFAULT_CLIP_X0, floor: bool = True) -> np.ndarray:
     """Re-style one real clip (of any length) into every style in ``style``: ``[len(style), T, 132]``.
 
     A clip longer than ``window`` frames is transferred in overlapping windows of about that
@@ -230,6 +231,7 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
         root_guidance: the ``RootGuidance`` scale towards the source's root steps (0: off).
         keep_contacts: give the result the source's foot contacts (so the foot clean-up pins the
             feet where the source's were).
+        floor: stand the result on the floor (``postprocess.place_on_floor``; default).
     """
     if method not in METHODS:
         raise SmlibError(f"unknown transfer method {method!r}; choose from {', '.join(METHODS)}")
@@ -285,7 +287,7 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
         out = with_root(out, np.repeat(root_of(features)[None], B, 0))
     if keep_contacts:
         out[..., CONTACT_CHANNELS] = features[None, :, CONTACT_CHANNELS]
-    return out
+    return place_on_floor(out) if floor else out
 
 
 # ----------------------------------------------------------------------------------- paths
@@ -372,7 +374,7 @@ def path_root(path: np.ndarray, height: float) -> np.ndarray:
 def follow_path(run: Run, path: Any, style: Any = "neutral", content: Any = "walk", *, n: int = 1,
                 sampling_steps: int = 50, root_guidance: float = 0.0, guidance: float = 0.0, seed: int = 0,
                 keep_path: bool = True, final_timestep: int = FINAL_TIMESTEP,
-                clip_x0: Any = DEFAULT_CLIP_X0) -> np.ndarray:
+                clip_x0: Any = DEFAULT_CLIP_X0, floor: bool = True) -> np.ndarray:
     """Clips ``[n, T, 132]`` of ``style`` and ``content`` walking ``path`` (see ``read_path``).
 
     The pose is generated from noise under the labels; the result's ground path and facing are
@@ -395,7 +397,8 @@ def follow_path(run: Run, path: Any, style: Any = "neutral", content: Any = "wal
                                        final_timestep=final_timestep,
                                        style=torch.full((n,), style_id, device=device),
                                        content=torch.full((n,), content_id, device=device))
-    return with_root(run.decode(result), root) if keep_path else run.decode(result)
+    out = with_root(run.decode(result), root) if keep_path else run.decode(result)
+    return place_on_floor(out) if floor else out
 
 
 # ----------------------------------------------------------------------------------- joins
@@ -501,7 +504,7 @@ def _join_roots(generated: np.ndarray, source: np.ndarray, keep_start: int, keep
 def inbetween(run: Run, clip: Any, keep_start: int, keep_end: int, style: Any = None, content: Any = None, *,
               n: int = 1, sampling_steps: int = 50, resample: int = 0, guidance: float = 0.0, seed: int = 0,
               join_span: int = JOIN_SPAN, final_timestep: int = FINAL_TIMESTEP,
-              clip_x0: Any = DEFAULT_CLIP_X0) -> np.ndarray:
+              clip_x0: Any = DEFAULT_CLIP_X0, floor: bool = True) -> np.ndarray:
     """Fill the frames between a clip's first ``keep_start`` and last ``keep_end`` frames: ``[n, T, 132]``.
 
     The kept frames are known to the sampler (``Inpainting`` over whole frames, RePaint's
@@ -537,7 +540,7 @@ def inbetween(run: Run, clip: Any, keep_start: int, keep_end: int, style: Any = 
     out[..., ROOT_CHANNELS] = smooth_root_joins(root, inpaint.mask.cpu(), join_span)
     kept = np.r_[0:keep_start, T - keep_end:T]
     out[:, kept] = features[kept]
-    return out
+    return place_on_floor(out, fixed=inpaint.mask.reshape(-1).cpu().numpy() > 0.5) if floor else out
 
 
 # ----------------------------------------------------------------------------------- long clips
@@ -585,7 +588,7 @@ class LongClip:
 def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int = 1, window: int = LONG_WINDOW,
                   overlap: int = LONG_OVERLAP, sampling_steps: int = 50, resample: int = 0, seed: int = 0,
                   trim: int = 4, join_span: int = JOIN_SPAN, final_timestep: int = FINAL_TIMESTEP,
-                  clip_x0: Any = DEFAULT_CLIP_X0) -> LongClip:
+                  clip_x0: Any = DEFAULT_CLIP_X0, floor: bool = True) -> LongClip:
     """Clips of any length by outpainting: ``window``-frame pieces, each one's first ``overlap``
     frames held to the previous piece's last (``Inpainting``), the root integrated across them.
 
@@ -635,7 +638,7 @@ def generate_long(run: Run, style: Any, content: Any, n_frames: int, *, n: int =
             done += keep - overlap
         previous = result.x0[..., :keep]
     features = np.concatenate(pieces, axis=1)[:, :n_frames]
-    return LongClip(features, [s for s in seams if s < n_frames])
+    return LongClip(place_on_floor(features) if floor else features, [s for s in seams if s < n_frames])
 
 
 def _continue_root(pieces: list[np.ndarray], raw: np.ndarray, overlap: int) -> np.ndarray:

@@ -11,6 +11,9 @@ Paper section 4.1 applies "a Gaussian filter and inverse kinematics" to generate
   torch (float64 on CPU, analytic lever-arm Jacobian, every frame at once); numpy in and out.
   Unlike the reference (bug B11) the contacts are thresholded at 0.5, and feet are pinned at
   the height where they actually stand, not forced to y = 0.
+- ``place_on_floor``: the root height moved, frame by frame, so the toes in contact stand on the
+  floor (y = 0) and no foot joint goes under it; the generation and editing functions apply it
+  to everything they return.
 - ``foot_skating`` (``smlib.metrics``): the metric, mean horizontal foot speed while in contact.
 - ``export_bvh``: features -> BVH on the CMU skeleton at 30 fps, in native units, metres or cm.
 """
@@ -23,11 +26,11 @@ from typing import Any, Sequence
 
 import numpy as np
 import torch
-from scipy.ndimage import gaussian_filter1d
+from scipy.ndimage import distance_transform_edt, gaussian_filter1d, maximum_filter1d
 
 from smlib.bvh import Motion, write_bvh
 from smlib.errors import SmlibError
-from smlib.features import features_to_motion
+from smlib.features import features_to_motion, foot_contacts, joint_positions
 from smlib.layout import CONTACT_CHANNELS, N_FEATURES, N_MOTION, POSITION_CHANNELS, ROTATION_CHANNELS, YAW_CHANNEL
 from smlib.metrics import foot_skating  # noqa: F401  (the metric is smlib.metrics'; re-exported)
 from smlib.rotations import fix_quaternion_signs, quat_mul, quat_normalize, quat_to_matrix  # noqa: F401
@@ -71,6 +74,81 @@ def smooth_features(features: Any, sigma: float = 1.0, *, contacts: bool = False
     if contacts and features.shape[-1] == N_FEATURES:
         smoothed = gaussian_filter1d(features[..., CONTACT_CHANNELS], sigma, axis=time, mode="nearest")
         features[..., CONTACT_CHANNELS] = (smoothed >= 0.5).astype(np.float64)
+    return features
+
+
+# ---------------------------------------------------------------------------------- the floor
+#: Gaussian sigma (frames) of the height correction: the body is lowered or raised smoothly.
+FLOOR_SIGMA = 6.0
+#: Frames over which the correction fades in next to frames that must not move (``fixed``).
+FLOOR_FADE = 16
+_TOES = (1, 3)  # the toes among the foot joints / contact channels (skeleton.FOOT_JOINTS order)
+_HEIGHT = POSITION_CHANNELS.start + 1
+
+
+def _fill_gaps(values: np.ndarray) -> np.ndarray:
+    """``values [N, T]`` with NaNs linearly interpolated along T (held at the ends); a row that is all
+    NaN becomes 0."""
+    out = np.zeros_like(values)
+    frames = np.arange(values.shape[1])
+    for i, row in enumerate(values):  # one row per clip, not per frame
+        known = np.isfinite(row)
+        if known.any():
+            out[i] = np.interp(frames, frames[known], row[known])
+    return out
+
+
+def floor_offsets(features: np.ndarray, sigma: float = FLOOR_SIGMA) -> np.ndarray:
+    """How far ``features [..., T, 128|132]`` stand above the floor, per frame: ``[..., T]``.
+
+    The mean height of the toes in contact (the contact channels > 0.5, or ``foot_contacts`` of
+    the joints for 128-channel features), interpolated across frames without a toe down and
+    Gaussian-smoothed along time; a clip with no toe ever down gives its lowest toe height.
+    """
+    features = _check_features(features)
+    positions = joint_positions(features, n_joints=11)[..., list(FOOT_JOINTS), 1]  # [..., T, 4]
+    if features.shape[-1] == N_FEATURES:
+        contacts = features[..., CONTACT_CHANNELS] > 0.5
+    else:
+        flat = joint_positions(features.reshape(-1, *features.shape[-2:]))
+        contacts = np.stack([foot_contacts(p) > 0.5 for p in flat]).reshape(positions.shape)
+    toes, down = positions[..., list(_TOES)], contacts[..., list(_TOES)]
+    count = down.sum(-1)
+    heights = np.where(count > 0, (toes * down).sum(-1) / np.maximum(count, 1), np.nan)  # [..., T]
+    rows = heights.reshape(-1, heights.shape[-1])
+    never = ~np.isfinite(rows).any(axis=1)
+    rows = _fill_gaps(rows)
+    rows[never] = toes.reshape(len(rows), -1).min(axis=1)[never, None]
+    return gaussian_filter1d(rows, sigma, axis=-1, mode="nearest").reshape(heights.shape)
+
+
+def place_on_floor(features: Any, *, sigma: float = FLOOR_SIGMA, fixed: Any = None,
+                   fade: int = FLOOR_FADE) -> np.ndarray:
+    """``features [..., T, 128|132]`` with the root height moved so the clip stands on the floor (y = 0).
+
+    Two corrections of the root height channel, both smooth along time: the toes in contact are
+    brought to the floor (minus ``floor_offsets``, which also takes out a drift of the height
+    over a long clip), then the body is lifted wherever a foot joint would still be under it (the
+    lift is the largest need within ``sigma`` frames, smoothed, never less than the need). The
+    pose and the ground path are untouched. ``fixed [T]`` (bool) marks frames that must stay as
+    they are (e.g. the kept frames of an in-betweening): the correction is 0 there and fades in
+    over ``fade`` frames. Vectorised over clips and frames.
+    """
+    features = _check_features(_numpy(features)).copy()
+    offset = floor_offsets(features, sigma)  # [..., T]
+    lowest = joint_positions(features, n_joints=11)[..., list(FOOT_JOINTS), 1].min(-1) - offset
+    need = np.maximum(-lowest, 0.0)
+    width = 2 * int(np.ceil(sigma)) + 1
+    lift = np.maximum(need, gaussian_filter1d(maximum_filter1d(need, width, axis=-1, mode="nearest"), sigma,
+                                              axis=-1, mode="nearest"))
+    change = lift - offset
+    if fixed is not None:
+        fixed = np.asarray(fixed, dtype=bool).reshape(-1)
+        if fixed.shape[0] != features.shape[-2]:
+            raise SmlibError(f"fixed has {fixed.shape[0]} frames, the clip {features.shape[-2]}")
+        if fixed.any():
+            change = change * _smoothstep(distance_transform_edt(~fixed) / max(fade, 1))
+    features[..., _HEIGHT] += change
     return features
 
 

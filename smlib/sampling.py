@@ -29,6 +29,7 @@ import torch
 from smlib.diffusion import DEFAULT_CLIP_X0, SAMPLERS, ClassifierFreeGuidance, SampleResult
 from smlib.errors import SmlibError
 from smlib.files import atomic_write
+from smlib.postprocess import place_on_floor
 from smlib.editing import METHODS, check_length, load_clip, transfer  # noqa: F401  (transfer re-exported)
 from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run, load_run, pretrained_checkpoint
@@ -87,6 +88,7 @@ def generate(
     model: torch.nn.Module | None = None,
     progress: bool = False,
     final_timestep: int = FINAL_TIMESTEP,
+    floor: bool = True,
 ) -> np.ndarray:
     """``n`` clips per (style, content) pair as raw features ``[N, T, 132]``, one batched sampler call.
 
@@ -103,6 +105,8 @@ def generate(
         progress: show a progress bar over the sampling steps.
         final_timestep: where DDIM's chain ends (``recipe.FINAL_TIMESTEP``, decision D15; 0 walks
             it to the end). DDPM always walks every step.
+        floor: stand the clips on the floor (``postprocess.place_on_floor``; default); False
+            returns the network's output as it is.
 
     Taught in notebooks/06, section 1.
     """
@@ -121,7 +125,7 @@ def generate(
     extra = dict(final_timestep=final_timestep) if sampler == "ddim" else {}
     result = _run_sampler(run, guided, sampler, sampling_steps, x_T=noise.to(device), generator=step_noise,
                           clip_x0=clip_x0, progress=progress, **extra, **cond)
-    return decode(run, result)
+    return place_on_floor(decode(run, result)) if floor else decode(run, result)
 
 
 class StyleMixture(torch.nn.Module):

@@ -363,3 +363,32 @@ def test_a_long_clip_is_transferred_in_windows_the_model_was_built_for(run, clip
     lengths.clear()
     whole = editing.transfer(run, source, "old", 0.5, content="walk", sampling_steps=4, window=T)
     assert set(lengths) == {T} and whole.shape == (1, T, 132)
+
+
+# ----------------------------------------------------------------------------------- on the floor
+
+
+def _lowest_toe(features: np.ndarray) -> float:
+    from smlib.features import joint_positions
+
+    return float(joint_positions(features)[..., [5, 10], 1].min())
+
+
+def test_every_edit_stands_on_the_floor(run, bvh_dir, clips):
+    from smlib.sampling import generate
+
+    source = clips["neutral_01_000"]
+    outputs = {
+        "transfer": lambda **k: editing.transfer(run, bvh_dir / SOURCE, "old", sampling_steps=4, **k),
+        "follow_path": lambda **k: editing.follow_path(run, source[:, [124, 126]], sampling_steps=4, **k),
+        "generate_long": lambda **k: editing.generate_long(run, "old", "walk", 100, window=48, overlap=12,
+                                                           sampling_steps=3, **k).features,
+        "generate": lambda **k: generate(run, "old", "walk", 2, sampling_steps=4, **k),
+    }
+    for name, make in outputs.items():
+        raw, placed = make(floor=False), make()
+        assert _lowest_toe(placed) >= -1e-6, name
+        assert not np.allclose(raw[..., 125], placed[..., 125]), name  # the network's own heights are not on it
+    filled = editing.inbetween(run, bvh_dir / SOURCE, 8, 8, sampling_steps=4)
+    assert np.array_equal(filled[0, :8], source[:8]) and np.array_equal(filled[0, -8:], source[-8:])
+    assert _lowest_toe(filled[:, 24:-24]) >= -1e-6

@@ -13,6 +13,7 @@ from smlib.postprocess import (
     export_bvh,
     fix_quaternion_signs,
     foot_skating,
+    place_on_floor,
     remove_foot_skating,
     smooth_features,
     solve_leg_ik,
@@ -221,3 +222,39 @@ def test_export_rejects_unknown_units(walk, tmp_path):
     with pytest.raises(SmlibError, match="units 'ft': expected one of native, m, cm"):
         export_bvh(walk[:5], tmp_path / "x.bvh", units="ft")
     assert not (tmp_path / "x.bvh").exists()
+
+
+# ------------------------------------------------------------------------------------ the floor
+def _toes(features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Toe heights ``[..., T, 2]`` and whether each toe is in contact."""
+    from smlib.features import joint_positions
+
+    return joint_positions(features)[..., [5, 10], 1], features[..., [129, 131]] > 0.5
+
+
+def test_place_on_floor_stands_a_sunk_drifting_clip_on_the_floor(walk):
+    sunk = walk.copy()
+    sunk[:, 125] += np.linspace(-20.0, 15.0, len(walk))  # under the floor, then drifting up through it
+    toes, down = _toes(sunk)
+    assert toes.min() < -15 and np.abs(toes[down]).mean() > 5
+    placed = place_on_floor(sunk)
+    toes, down = _toes(placed)
+    assert toes.min() >= -1e-9 and np.abs(toes[down]).mean() < 0.5
+    height = placed[:, 125] - walk[:, 125]  # of the 35 units of drift, a small smooth offset is left
+    assert np.ptp(height) < 1.5
+    untouched = [c for c in range(132) if c != 125]
+    assert np.array_equal(placed[:, untouched], sunk[:, untouched])
+
+
+def test_place_on_floor_is_per_clip_and_keeps_fixed_frames(walk):
+    lifted = walk.copy()
+    lifted[:, 125] += 7.0
+    both = place_on_floor(np.stack([walk, lifted]))
+    np.testing.assert_allclose(both[0], place_on_floor(walk), atol=1e-12)
+    np.testing.assert_allclose(both[1], place_on_floor(lifted), atol=1e-12)
+    fixed = np.zeros(len(walk), bool)
+    fixed[:10] = True
+    held = place_on_floor(lifted, fixed=fixed)
+    assert np.array_equal(held[:10], lifted[:10]) and np.abs(_toes(held[40:])[0].min()) < 0.5
+    with pytest.raises(SmlibError, match="fixed has 3 frames, the clip"):
+        place_on_floor(walk, fixed=[True, False, True])
