@@ -17,9 +17,14 @@ contact keeping, no clean-up). Each result is scored against its source:
   height in the clip, ``below_floor``: the share of results whose toes go under -1;
 - ``root_height_max`` next to ``source_root_height_max``: hips rising;
 - ``jitter_ratio``: ``metrics.jitter`` of the result over the source's;
-- ``lag``: the shift (frames, within +-2 s) that best lines the result's foot heights up with the
+- ``lag``: the shift (frames, within +-0.5 s) that best lines the result's foot heights up with the
   source's, and ``foot_height_correlation`` at no shift: a clip that keeps its timing has 0 and a
-  high correlation.
+  high correlation. The long clips repeat a 2-4 s clip, so a wider search would find the same
+  step one repetition away; half a second is under half the shortest repetition.
+
+``--window N`` sets ``transfer``'s window (a clip longer than it is transferred in overlapping
+windows; ``--window 100000`` transfers every clip whole) and ``--no-floor`` returns the network's
+heights (``floor=False``): both together measure transfer as it was before windows and the floor.
 
 Rows are means over the clips of each variant (``manifest.json``) and their 8 results; long
 clips are also listed one by one. This is a measurement, not a test: it changes nothing.
@@ -40,7 +45,7 @@ from smlib import config  # noqa: E402
 from smlib.classifiers import resolve_classifiers  # noqa: E402
 from smlib.clips import read_clip  # noqa: E402
 from smlib.data import load_dataset  # noqa: E402
-from smlib.editing import transfer  # noqa: E402
+from smlib.editing import LONG_WINDOW, transfer  # noqa: E402
 from smlib.errors import SmlibError  # noqa: E402
 from smlib.evaluate import clip_predictions, jsonable  # noqa: E402
 from smlib.features import CONTACT_CHANNELS, foot_contacts, joint_positions  # noqa: E402
@@ -51,7 +56,7 @@ from smlib.xia import CONTENTS, STYLES, read_labels  # noqa: E402
 TOES = (5, 10)  # LeftToeBase, RightToeBase
 FOOT = (4, 5, 9, 10)
 ROOT_HEIGHT = 125
-MAX_LAG = 60  # frames: 2 s
+MAX_LAG = 15  # frames: 0.5 s
 
 
 def foot_height(positions: np.ndarray) -> np.ndarray:
@@ -101,9 +106,10 @@ def source_scores(source: np.ndarray, positions: np.ndarray) -> dict:
             "source_toe_min": float(toes.min()), "source_root_height_max": float(source[:, ROOT_HEIGHT].max())}
 
 
-def transfer_clip(run, classifiers, features: np.ndarray, style: str, content: str, seed: int) -> list[dict]:
+def transfer_clip(run, classifiers, features: np.ndarray, style: str, content: str, seed: int,
+                  **settings) -> list[dict]:
     """One record per target style for a source clip ``[T, 132]``."""
-    out = transfer(run, features, "all", 0.5, content=content, source_style=style, seed=seed)
+    out = transfer(run, features, "all", 0.5, content=content, source_style=style, seed=seed, **settings)
     _, predicted = clip_predictions(classifiers, list(out))
     positions = joint_positions(features[None])[0]
     own = source_scores(features, positions)
@@ -133,8 +139,11 @@ def main() -> None:
     parser.add_argument("--checkpoint", help="RUN_DIR (default: the pretrained model)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--variants", nargs="*", help="only these variants (e.g. cmu long)")
+    parser.add_argument("--window", type=int, default=LONG_WINDOW, help="transfer window in frames")
+    parser.add_argument("--no-floor", action="store_true", help="do not place the results on the floor")
     parser.add_argument("--out", help="write the measurements here (JSON)")
     args = parser.parse_args()
+    settings = dict(window=args.window, floor=not args.no_floor)
 
     folder = args.clips or config.DEFAULT_CACHE / "foreign"
     if not (folder / "labels.csv").is_file():
@@ -152,7 +161,7 @@ def main() -> None:
             break
         name = data.clip_names[index]
         style, content = STYLES[data.clip_styles[index]], CONTENTS[data.clip_contents[index]]
-        for record in transfer_clip(run, classifiers, data.clips[index], style, content, args.seed):
+        for record in transfer_clip(run, classifiers, data.clips[index], style, content, args.seed, **settings):
             records.append({"file": name, "variant": "xia", "style": style, "content": content, **record})
     for file, (style, content) in sorted(labels.items()):
         variant = manifest[file]["variant"]
@@ -164,7 +173,7 @@ def main() -> None:
             skipped.append({"file": file, "error": str(error).replace(str(folder) + "/", "")})
             continue
         reading.append(clip.describe().replace(str(folder) + "/", ""))
-        for record in transfer_clip(run, classifiers, clip.features, style, content, args.seed):
+        for record in transfer_clip(run, classifiers, clip.features, style, content, args.seed, **settings):
             records.append({"file": file, "variant": variant, "style": style, "content": content, **record})
     seconds = time.perf_counter() - start
     variants = sorted({r["variant"] for r in records}, key=lambda v: (v != "xia", v))
@@ -182,7 +191,7 @@ def main() -> None:
         print(f"skipped {item['file']}: {item['error']}")
     print(f"{len(records)} results in {seconds:.0f} s")
     name = "pretrained/cpu" if args.checkpoint is None else Path(args.checkpoint).name  # no machine paths
-    result = {"checkpoint": name, "t0": 0.5, "method": "sdedit", "seed": args.seed, "seconds": seconds,
+    result = {"checkpoint": name, "t0": 0.5, "method": "sdedit", "seed": args.seed, **settings, "seconds": seconds,
               "variants": rows, "long_clips": long_clips, "skipped": skipped, "read": reading, "results": records}
     if args.out:
         Path(args.out).write_text(json.dumps(jsonable(result), indent=1) + "\n")

@@ -25,6 +25,8 @@ removes the jolt that replacement leaves (D16). Taught in notebooks/06, sections
 
 from __future__ import annotations
 
+import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,6 +46,7 @@ from smlib.normalize import _wrap_angle
 from smlib.postprocess import place_on_floor
 from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run
+from smlib.windows import make_windows
 from smlib.xia import CONTENTS, STYLES, parse_clip_name, parse_labels
 
 METHODS = ("sdedit", "inversion")
@@ -78,6 +81,71 @@ def load_clip(clip: Any) -> tuple[np.ndarray, int | None, int | None]:
     if features.ndim != 2 or features.shape[1] != N_FEATURES:
         raise SmlibError(f"expected a BVH path, a Motion or features [T, {N_FEATURES}]; got shape {features.shape}")
     return features, style, content
+
+
+#: Share of the held-out real windows whose distance to the training windows stays under the
+#: warning threshold (``Familiarity``).
+FAMILIAR_QUANTILE = 0.99
+
+
+@dataclass
+class Familiarity:
+    """How far a clip lies from the clips a run was trained on, and when that is too far.
+
+    The distance of one 32-frame window: for each of the run's normalised diffused channels
+    (``Run.encode``), the root-mean-square difference over the frames to the training window
+    nearest on that channel; the largest over the channels. A window scores high when some channel
+    (a joint's rotation) does what no training window does with it, which a distance over all
+    channels at once dilutes (a body pitched 80 degrees changes one joint of 31). The threshold is
+    the ``FAMILIAR_QUANTILE`` quantile of the same distance over the held-out real windows. A clip
+    is unfamiliar when the median of its windows' distances is beyond the threshold: most of it
+    looks like nothing the model saw, and a transfer may not keep it.
+
+    Attributes:
+        train: ``[D, K, 32]`` the training windows, encoded, channel first.
+        threshold: the distance beyond which a window is unusual.
+        heldout_median: the median held-out window's distance (for scale in messages).
+    """
+
+    train: Tensor
+    threshold: float
+    heldout_median: float
+
+    @classmethod
+    def fit(cls, run: Run, data: Any, quantile: float = FAMILIAR_QUANTILE) -> Familiarity:
+        """From prepared data (``data.PreparedData``): its training and held-out windows."""
+        train = _encoded_windows(run, data.train.windows)
+        heldout = _nearest(_encoded_windows(run, data.heldout.windows), train)
+        return cls(train, float(np.quantile(heldout, quantile)), float(np.median(heldout)))
+
+    def distances(self, run: Run, features: np.ndarray) -> np.ndarray:
+        """``[K]`` each window's distance of a clip ``[T, 132]`` to the nearest training window."""
+        return _nearest(_encoded_windows(run, make_windows(np.asarray(features, np.float64))), self.train)
+
+    def check(self, run: Run, features: np.ndarray, where: str = "the clip") -> float:
+        """The clip's median window distance; a ``UserWarning`` when it is beyond the threshold."""
+        distance = float(np.median(self.distances(run, features)))
+        if distance > self.threshold:
+            warnings.warn(f"{where} lies far from the training clips (median window distance {distance:.2f}; "
+                          f"{FAMILIAR_QUANTILE:.0%} of held-out real windows are within {self.threshold:.2f}, "
+                          f"typically {self.heldout_median:.2f}): the result may not keep the clip", stacklevel=3)
+        return distance
+
+
+def _encoded_windows(run: Run, windows: np.ndarray) -> Tensor:
+    """Windows ``[K, 32, 132]`` -> their encoded diffused channels ``[D, K, 32]`` (float64, CPU)."""
+    x0, _ = run.encode(windows)
+    return x0.double().cpu().transpose(0, 1).contiguous()
+
+
+def _nearest(queries: Tensor, reference: Tensor, budget: int = 2_000_000) -> np.ndarray:
+    """``[Q]`` for queries ``[D, Q, T]``: the largest over channels of the RMS distance to the nearest
+    reference window ``[D, K, T]`` on that channel."""
+    D, K, T = reference.shape
+    chunk = max(1, budget // (D * K))
+    out = [torch.cdist(queries[:, i:i + chunk], reference).min(dim=2).values.amax(dim=0)
+           for i in range(0, queries.shape[1], chunk)]
+    return (torch.cat(out) / math.sqrt(T)).numpy()
 
 
 def check_length(run: Run, n_frames: int, what: str = "the clip") -> None:
@@ -206,7 +274,7 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
              source_content: str | int | None = None, sampling_steps: int = 50, guidance: float = 0.0,
              keep_root: bool = True, root_guidance: float = 0.0, keep_contacts: bool = False, seed: int = 0,
              window: int = LONG_WINDOW, overlap: int = LONG_OVERLAP, join_span: int = JOIN_SPAN,
-             clip_x0: Any = DEFAULT_CLIP_X0, floor: bool = True) -> np.ndarray:
+             familiarity: Familiarity | None = None, clip_x0: Any = DEFAULT_CLIP_X0, floor: bool = True) -> np.ndarray:
     """Re-style one real clip (of any length) into every style in ``style``: ``[len(style), T, 132]``.
 
     A clip longer than ``window`` frames is transferred in overlapping windows of about that
@@ -232,11 +300,14 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
         keep_contacts: give the result the source's foot contacts (so the foot clean-up pins the
             feet where the source's were).
         floor: stand the result on the floor (``postprocess.place_on_floor``; default).
+        familiarity: a ``Familiarity`` of the run's data: warns when the clip lies far from it.
     """
     if method not in METHODS:
         raise SmlibError(f"unknown transfer method {method!r}; choose from {', '.join(METHODS)}")
     features, named_style, named_content = load_clip(clip)
     check_length(run, len(features))
+    if familiarity is not None:
+        familiarity.check(run, features, str(clip) if isinstance(clip, (str, Path)) else "the clip")
     if source_style is not None:
         (named_style,) = parse_labels(source_style, STYLES, "style")
     if source_content is not None:

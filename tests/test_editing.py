@@ -392,3 +392,27 @@ def test_every_edit_stands_on_the_floor(run, bvh_dir, clips):
     filled = editing.inbetween(run, bvh_dir / SOURCE, 8, 8, sampling_steps=4)
     assert np.array_equal(filled[0, :8], source[:8]) and np.array_equal(filled[0, -8:], source[-8:])
     assert _lowest_toe(filled[:, 24:-24]) >= -1e-6
+
+
+# ----------------------------------------------------------------------------------- far from the data
+
+
+def test_a_clip_far_from_the_training_clips_is_warned_about_and_a_xia_clip_is_not(xia, bvh_dir):
+    import warnings
+
+    from smlib.rotations import quat_mul
+
+    run = tiny_run(xia.normalizer, prediction="x0", preconditioning="edm", root_frame="local")  # the data's z-scores
+    familiarity = editing.Familiarity.fit(run, xia)
+    assert 0 < familiarity.heldout_median < familiarity.threshold
+    heldout = [c for c, h in zip(xia.clips, xia.clip_heldout) if h][0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert familiarity.check(run, heldout) <= familiarity.threshold
+        editing.transfer(run, bvh_dir / SOURCE, "old", sampling_steps=2, familiarity=familiarity)
+    pitched = heldout.copy()  # the whole body tipped 80 degrees forward: no Xia clip moves so
+    tilt = np.array([np.cos(0.7), np.sin(0.7), 0.0, 0.0])
+    pitched[:, :4] = quat_mul(np.broadcast_to(tilt, pitched[:, :4].shape), pitched[:, :4])
+    with pytest.warns(UserWarning, match="the clip lies far from the training clips .*may not keep the clip"):
+        distance = familiarity.check(run, pitched)
+    assert distance > 1.5 * familiarity.threshold
