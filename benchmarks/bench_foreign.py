@@ -4,7 +4,8 @@
     OMP_NUM_THREADS=1 python benchmarks/bench_foreign.py --out results/foreign_transfer_pretrained_cpu.json
     OMP_NUM_THREADS=1 python benchmarks/bench_foreign.py --clips DIR --checkpoint RUN_DIR
 
-Every clip listed in ``DIR/labels.csv`` goes through ``smlib.clips.read_clip`` (the held-out Xia
+The scores are ``evaluate.transfer_scores`` (``smlib evaluate --transfer --clips DIR`` gives the
+same for any labelled folder). Every clip listed in ``DIR/labels.csv`` goes through ``smlib.clips.read_clip`` (the held-out Xia
 clips themselves too, as the ``xia`` rows) and ``editing.transfer`` into all 8 styles at
 t0 = 0.5 with the library's defaults (SDEdit, the source's ground path and facing kept, no
 contact keeping, no clean-up). Each result is scored against its source:
@@ -47,56 +48,13 @@ from smlib.clips import read_clip  # noqa: E402
 from smlib.data import load_dataset  # noqa: E402
 from smlib.editing import LONG_WINDOW, transfer  # noqa: E402
 from smlib.errors import SmlibError  # noqa: E402
-from smlib.evaluate import clip_predictions, jsonable  # noqa: E402
-from smlib.features import CONTACT_CHANNELS, foot_contacts, joint_positions  # noqa: E402
-from smlib.metrics import contact_f1, jitter, root_path_error  # noqa: E402
+from smlib.evaluate import clip_predictions, jsonable, transfer_scores  # noqa: E402
+from smlib.features import joint_positions  # noqa: E402
 from smlib.runs import load_run  # noqa: E402
 from smlib.xia import CONTENTS, STYLES, read_labels  # noqa: E402
 
 TOES = (5, 10)  # LeftToeBase, RightToeBase
-FOOT = (4, 5, 9, 10)
 ROOT_HEIGHT = 125
-MAX_LAG = 15  # frames: 0.5 s
-
-
-def foot_height(positions: np.ndarray) -> np.ndarray:
-    """Mean height of the four foot joints per frame ``[T]``."""
-    return positions[:, list(FOOT), 1].mean(axis=1)
-
-
-def timing(result: np.ndarray, source: np.ndarray, max_lag: int = MAX_LAG) -> tuple[int, float]:
-    """(lag, correlation at lag 0) of the foot-height signals ``[T]`` of a result and its source.
-
-    The lag is the shift of the result, within ``max_lag`` frames and at least half the clip of
-    overlap, with the largest correlation (negative: the result moves earlier)."""
-    a, b = result - result.mean(), source - source.mean()
-
-    def correlation(shift: int) -> float:
-        x, y = (a[shift:], b[: len(b) - shift]) if shift >= 0 else (a[:shift], b[-shift:])
-        denominator = np.linalg.norm(x) * np.linalg.norm(y)
-        return float(x @ y / denominator) if denominator > 0 else 0.0
-
-    shifts = [s for s in range(-max_lag, max_lag + 1) if len(a) - abs(s) >= len(a) // 2]
-    best = max(shifts, key=correlation)
-    return int(-best), correlation(0)
-
-
-def scores(result: np.ndarray, source: np.ndarray, source_positions: np.ndarray) -> dict:
-    positions = joint_positions(result[None])[0]  # [T, 31, 3]
-    contacts = foot_contacts(positions)
-    toes = positions[:, list(TOES), 1]
-    toes_down = toes[contacts[:, [1, 3]] > 0.5]
-    lag, correlation = timing(foot_height(positions), foot_height(source_positions))
-    return {
-        "contact_f1": contact_f1(contacts, source[:, CONTACT_CHANNELS]),
-        "root_path_error": root_path_error(result, source),
-        "toe_contact_height": float(np.abs(toes_down).mean()) if toes_down.size else float("nan"),
-        "toe_min": float(toes.min()),
-        "root_height_max": float(result[:, ROOT_HEIGHT].max()),
-        "jitter_ratio": jitter(positions[None]) / jitter(source_positions[None]),
-        "lag": lag,
-        "foot_height_correlation": correlation,
-    }
 
 
 def source_scores(source: np.ndarray, positions: np.ndarray) -> dict:
@@ -114,7 +72,7 @@ def transfer_clip(run, classifiers, features: np.ndarray, style: str, content: s
     positions = joint_positions(features[None])[0]
     own = source_scores(features, positions)
     return [{"target": STYLES[target], "style_correct": bool(predicted[target] == target),
-             **scores(result, features, positions), **own} for target, result in enumerate(out)]
+             **transfer_scores(result, features), **own} for target, result in enumerate(out)]
 
 
 SUMMED = ("style_correct", "contact_f1", "root_path_error", "toe_contact_height", "source_toe_contact_height",

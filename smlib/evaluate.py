@@ -461,7 +461,7 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
     notebooks/06, section 11.
     """
     from smlib.editing import transfer
-    from smlib.features import foot_contacts
+    from smlib.features import foot_contacts, joint_positions
     from smlib.metrics import aligned_pose_distance, contact_f1, root_path_error
     from smlib.postprocess import remove_foot_skating
     from smlib.xia import STYLES
@@ -526,6 +526,126 @@ def evaluate_transfer(run: Run, data: PreparedData, classifiers: Classifiers | s
                      "content_accuracy_real": accuracy(real_content, data.clip_contents[indices]),
                      "seconds": time.perf_counter() - start, "rows": rows,
                      "clips": records})
+
+
+#: The lag search of ``timing``: half a second, under half a repeated 2-4 s clip's period.
+MAX_LAG = 15
+_TOES, _FOOT, _ROOT_HEIGHT = (5, 10), (4, 5, 9, 10), 125
+
+
+def timing(result: np.ndarray, source: np.ndarray, max_lag: int = MAX_LAG) -> tuple[int, float]:
+    """(lag, correlation at lag 0) of two foot-height signals ``[T]`` (a result's and its source's).
+
+    The lag is the shift of the result within ``max_lag`` frames (and at least half the clip of
+    overlap) with the largest correlation; positive: the result runs ahead of the source."""
+    a, b = result - result.mean(), source - source.mean()
+
+    def correlation(shift: int) -> float:
+        x, y = (a[shift:], b[: len(b) - shift]) if shift >= 0 else (a[:shift], b[-shift:])
+        denominator = np.linalg.norm(x) * np.linalg.norm(y)
+        return float(x @ y / denominator) if denominator > 0 else 0.0
+
+    shifts = [s for s in range(-max_lag, max_lag + 1) if len(a) - abs(s) >= len(a) // 2]
+    return int(-max(shifts, key=correlation)), correlation(0)
+
+
+def transfer_scores(result: np.ndarray, source: np.ndarray) -> dict[str, float]:
+    """How a transferred clip ``[T, 132]`` keeps its source ``[T, 132]`` and stands on the floor.
+
+    ``contact_f1`` (its contacts by the data's rule against the source's), ``root_path_error``,
+    ``toe_contact_height`` (mean |toe height| over its toes' contact frames; the floor is y = 0),
+    ``toe_min``, ``root_height_max``, ``jitter_ratio`` (``metrics.jitter`` over the source's), and
+    the ``lag`` / ``foot_height_correlation`` of ``timing`` on the mean foot-joint heights."""
+    from smlib.metrics import contact_f1, jitter, root_path_error
+
+    positions, source_positions = joint_positions(result[None])[0], joint_positions(source[None])[0]
+    contacts = foot_contacts(positions)
+    toes = positions[:, list(_TOES), 1]
+    down = toes[contacts[:, [1, 3]] > 0.5]
+    lag, correlation = timing(positions[:, list(_FOOT), 1].mean(1), source_positions[:, list(_FOOT), 1].mean(1))
+    return {"contact_f1": contact_f1(contacts, source[:, CONTACT_CHANNELS]),
+            "root_path_error": root_path_error(result, source),
+            "toe_contact_height": float(np.abs(down).mean()) if down.size else float("nan"),
+            "toe_min": float(toes.min()), "root_height_max": float(result[:, _ROOT_HEIGHT].max()),
+            "jitter_ratio": jitter(positions[None]) / jitter(source_positions[None]),
+            "lag": lag, "foot_height_correlation": correlation}
+
+
+def evaluate_clips(run: Run, clips: str | Path, classifiers: Classifiers, *, t0: float = 0.5,
+                   method: str = "sdedit", sampling_steps: int = 50, seed: int = 0,
+                   familiarity: Any = None, say: Callable[[str], None] = print) -> dict[str, Any]:
+    """Style transfer of every clip a folder's ``labels.csv`` lists into all 8 styles, scored.
+
+    Each clip is read by ``clips.read_clip`` (any rate, CMU names, rest pose, bone lengths) and
+    transferred by ``editing.transfer`` with its labels; each result gets ``style_correct`` (the
+    classifiers name the target style) and ``transfer_scores``. A clip that cannot be read is
+    listed under ``skipped`` with its one-line error; with a ``familiarity``
+    (``editing.Familiarity``) each clip's distance to the training clips is recorded and a clip
+    beyond its threshold is ``warned``. Returns ``summary`` (means over all results, the share
+    of results with a toe under -1, the lowest toe), ``clips`` (one row per clip) and ``results``.
+    """
+    from smlib.clips import read_clip
+    from smlib.editing import transfer
+    from smlib.errors import SmlibError
+    from smlib.xia import STYLES, read_labels
+
+    folder = Path(clips)
+    labels = read_labels(folder)
+    shortest = 2 * run.config.model.time_multiple
+    results, rows, skipped = [], [], []
+    start = time.perf_counter()
+    for file, (style, content) in sorted(labels.items()):
+        try:
+            clip = read_clip(folder / file, min_frames=shortest)
+        except SmlibError as error:
+            skipped.append({"file": file, "error": str(error)})
+            say(f"skipped {error}")
+            continue
+        distance = familiarity.check(run, clip.features, file) if familiarity is not None else float("nan")
+        out = transfer(run, clip.features, "all", t0, method=method, content=content, source_style=style,
+                       sampling_steps=sampling_steps, seed=seed)
+        _, predicted = clip_predictions(classifiers, list(out))
+        mine = [{"file": file, "target": STYLES[target], "style_correct": bool(predicted[target] == target),
+                 **transfer_scores(result, clip.features)} for target, result in enumerate(out)]
+        results += mine
+        rows.append({"file": file, "style": style, "content": content, "read": clip.describe(),
+                     "distance": distance,
+                     "warned": bool(familiarity is not None and distance > familiarity.threshold),
+                     **_means(mine)})
+    if not results:
+        raise EvaluationError(f"{folder}: none of the {len(labels)} clips in labels.csv could be transferred")
+    return jsonable({"folder": folder.name, "t0": t0, "method": method, "sampling_steps": sampling_steps,
+                     "seed": seed, "seconds": time.perf_counter() - start, "summary": _means(results),
+                     "clips": rows, "skipped": skipped, "results": results})
+
+
+def _means(records: list[dict[str, Any]]) -> dict[str, float]:
+    """Means of the scores over ``records``, the share with a toe under -1 and the lowest toe."""
+    keys = ("style_correct", "contact_f1", "root_path_error", "toe_contact_height", "toe_min", "root_height_max",
+            "jitter_ratio", "lag", "foot_height_correlation")
+    row = {}
+    for key in keys:
+        values = np.array([float(r[key]) for r in records])
+        row["style_accuracy" if key == "style_correct" else key] = (float(np.nanmean(values)) if np.isfinite(values).any()
+                                                                   else float("nan"))
+    row["abs_lag"] = float(np.mean([abs(r["lag"]) for r in records]))
+    row["below_floor"] = float(np.mean([r["toe_min"] < -1 for r in records]))
+    row["toe_min_lowest"] = float(min(r["toe_min"] for r in records))
+    row["n_results"] = len(records)
+    return row
+
+
+def format_clips(result: dict[str, Any]) -> str:
+    """The rows of ``evaluate_clips`` as a text table, one line per clip and the summary."""
+    keys = ("style_accuracy", "contact_f1", "root_path_error", "toe_contact_height", "toe_min_lowest",
+            "jitter_ratio", "abs_lag", "foot_height_correlation")
+    short = ("style", "F1", "path", "toe@c", "toemin", "jitter", "|lag|", "corr")
+    lines = [f"{'clip':32} " + " ".join(f"{k:>7}" for k in short) + "  warned"]
+    for row in [*result["clips"], {"file": "all", **result["summary"], "warned": ""}]:
+        cells = " ".join(f"{row[k]:7.2f}" if row.get(k) is not None else f"{'n/a':>7}" for k in keys)
+        lines.append(f"{row['file'][:32]:32} {cells}  {row['warned']}")
+    lines += [f"skipped {item['file']}: {item['error']}" for item in result["skipped"]]
+    return "\n".join(lines)
 
 
 def format_transfer(result: dict[str, Any]) -> str:

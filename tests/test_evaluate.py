@@ -180,3 +180,49 @@ def test_ratio_intervals_are_exact_where_every_replicate_has_the_same_ratio():
     noisy = {**gen, "nn": gen["nn"] * rng.uniform(0.5, 1.5, 12)}
     low, high = E._ratio_intervals(noisy, real, (clips, clips), n_boot=50, seed=0)["nn_train_ratio_ci95"]
     assert low < noisy["nn"].mean() / nn.mean() < high
+
+
+def test_evaluate_clips_scores_a_labelled_folder_and_names_what_it_skipped(tiny_run: Path, xia: PreparedData,
+                                                                           classifiers: E.Classifiers, bvh_dir: Path,
+                                                                           tmp_path: Path):
+    from smlib.bvh import read_bvh, write_bvh
+    from smlib.editing import Familiarity
+
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    write_bvh(folder / "walk_at_30.bvh", read_bvh(bvh_dir / "neutral_01_000.bvh").downsample(4))
+    (folder / "broken.bvh").write_text("HIERARCHY\nROOT Hips\n")
+    (folder / "labels.csv").write_text("file,style,content\nwalk_at_30.bvh,neutral,walk\nbroken.bvh,old,run\n")
+    run = T.load_run(tiny_run)
+    result = E.evaluate_clips(run, folder, classifiers, sampling_steps=3, familiarity=Familiarity.fit(run, xia),
+                              say=lambda *a: None)
+    (row,) = result["clips"]
+    assert row["file"] == "walk_at_30.bvh" and "82 at 30 fps" in row["read"] and row["warned"] is False
+    assert [s["file"] for s in result["skipped"]] == ["broken.bvh"] and "broken.bvh" in result["skipped"][0]["error"]
+    summary = result["summary"]
+    assert summary["n_results"] == 8 and summary["root_path_error"] == 0.0  # the path is kept
+    assert summary["toe_min_lowest"] >= -1e-6 and summary["below_floor"] == 0.0  # results stand on the floor
+    assert 0 <= summary["style_accuracy"] <= 1 and 0 <= summary["contact_f1"] <= 1
+    assert "walk_at_30.bvh" in E.format_clips(result) and "skipped broken.bvh" in E.format_clips(result)
+    ahead, source = np.sin(np.arange(60) / 3.0), np.sin((np.arange(60) - 4) / 3.0)  # 4 frames ahead of its source
+    lag, correlation = E.timing(ahead, source)
+    assert lag == 4 and correlation == pytest.approx(np.corrcoef(ahead, source)[0, 1], abs=0.05)
+
+
+def test_cli_evaluate_transfer_clips_writes_the_scores(tiny_run: Path, xia: PreparedData, classifiers: E.Classifiers,
+                                                       bvh_dir: Path, tmp_path: Path, capsys):
+    import shutil
+
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    shutil.copy(bvh_dir / "old_13_000.bvh", folder / "take.bvh")
+    (folder / "labels.csv").write_text("file,style,content\ntake.bvh,old,walk\n")
+    npz, out = xia.save(tmp_path / "data.npz"), tmp_path / "clips.json"
+    classifiers.save(tmp_path / "classifiers.pt")
+    common = ["evaluate", "--checkpoint", str(tiny_run), "--data", str(npz), "--classifiers",
+              str(tmp_path / "classifiers.pt"), "--sampling-steps", "2", "--out", str(out)]
+    assert main([*common, "--transfer", "--clips", str(folder)]) == 0
+    assert "take.bvh" in capsys.readouterr().out
+    assert json.loads(out.read_text())["summary"]["n_results"] == 8
+    assert main([*common, "--clips", str(folder)]) == 1
+    assert "--clips scores style transfer: add --transfer" in capsys.readouterr().err

@@ -1,5 +1,6 @@
-"""``smlib evaluate``: ``evaluate.evaluate_model`` (or, with ``--transfer``, ``evaluate.evaluate_transfer``)
-on a run, the metrics written as JSON and printed as a table."""
+"""``smlib evaluate``: ``evaluate.evaluate_model`` (or, with ``--transfer``, ``evaluate.evaluate_transfer``;
+with ``--transfer --clips DIR``, ``evaluate.evaluate_clips``) on a run, the metrics written as JSON and
+printed as a table."""
 
 from __future__ import annotations
 
@@ -9,8 +10,10 @@ from smlib.config import budget
 from smlib.data import load_dataset
 from smlib.diffusion import SAMPLERS
 from smlib.errors import EvaluationError
+from smlib.editing import Familiarity
 from smlib.evaluate import (
-    REFERENCE_SPLITS, WINDOW_CHOICES, evaluate_model, evaluate_transfer, format_metrics, format_transfer,
+    REFERENCE_SPLITS, WINDOW_CHOICES, evaluate_clips, evaluate_model, evaluate_transfer, format_clips, format_metrics,
+    format_transfer, resolve_classifiers,
 )
 from smlib.files import atomic_write_json
 from smlib.recipe import FINAL_TIMESTEP
@@ -43,6 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--transfer", action="store_true",
                         help="measure style transfer instead: every clip of --split into all 8 styles, at each "
                              "--t0 and method (target style, content, contact F1, root path error, pose distance)")
+    parser.add_argument("--clips", help="transfer: score the clips of this folder instead (listed in its labels.csv: "
+                                        "file,style,content), each into all 8 styles at the first --t0")
     parser.add_argument("--t0", type=float, nargs="+", default=[0.1, 0.25, 0.5, 0.75], help="transfer noise levels")
     parser.add_argument("--root-guidance", type=float, default=0.0, help="transfer: RootGuidance scale (0: off)")
     parser.add_argument("--guidance", type=float, default=0.0, help="transfer: classifier-free style guidance scale")
@@ -62,6 +67,16 @@ def run(args: argparse.Namespace) -> int:
         raise EvaluationError(f"--final-timestep {args.final_timestep}: expected 0 to {last - 1}")
     data = load_dataset(args.data, validation="validation" in run_.data_split, progress=False)
     steps = budget(50, 10) if args.sampling_steps is None else args.sampling_steps
+    if args.clips and not args.transfer:
+        raise EvaluationError("--clips scores style transfer: add --transfer")
+    if args.clips:
+        classifiers = resolve_classifiers(data, args.classifiers, run_.path.parent, say=print)
+        result = evaluate_clips(run_, args.clips, classifiers, t0=args.t0[0], sampling_steps=steps, seed=args.seed,
+                                familiarity=Familiarity.fit(run_, data))
+        atomic_write_json(args.out, result)
+        print(format_clips(result))
+        print(f"wrote {args.out}")
+        return 0
     if args.transfer:
         result = evaluate_transfer(run_, data, args.classifiers, t0s=tuple(args.t0), split=args.split,
                                    sampling_steps=steps, root_guidance=args.root_guidance, guidance=args.guidance,
