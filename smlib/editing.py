@@ -41,7 +41,7 @@ from smlib.diffusion import (
     DEFAULT_CLIP_X0, Callback, ClassifierFreeGuidance, ClipX0, Diffusion, Inpainting, SampleResult,
 )
 from smlib.errors import DataError, SmlibError
-from smlib.layout import CONTACT_CHANNELS, GROUND_CHANNELS, N_FEATURES, ROOT_CHANNELS, YAW_CHANNEL
+from smlib.layout import CONTACT_CHANNELS, GROUND_CHANNELS, N_FEATURES, N_ROTATION, ROOT_CHANNELS, YAW_CHANNEL
 from smlib.normalize import _wrap_angle
 from smlib.postprocess import place_on_floor
 from smlib.recipe import FINAL_TIMESTEP
@@ -279,9 +279,11 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
 
     A clip longer than ``window`` frames is transferred in overlapping windows of about that
     length, as ``generate_long`` generates: each window's first ``overlap`` frames are held to
-    the previous window's result (``Inpainting``) and the join is smoothed (``smooth_joins``), so
-    the model never sees a span much longer than it was trained on and a long take keeps its
-    timing like a short one.
+    the previous window's result (``Inpainting``), and the jolt where they meet the new frames is
+    smoothed (``smooth_joins``) in what the model changed of the clip, not in the clip itself
+    (the source is continuous, and its own quick changes are not a jolt to remove). The model
+    never sees a span much longer than it was trained on, and a long take keeps its timing like
+    a short one.
 
     Args:
         clip: a BVH path or a ``Motion`` (read by ``clips.read_clip``: any rate, CMU names, any bone
@@ -345,13 +347,12 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
         result = style_transfer(run.diffusion, model, x0[..., frames], t0, sampler="ddim",
                                 sampling_steps=sampling_steps, source=source, noise=noise[..., frames],
                                 inpaint=inpaint, clip_x0=clip_x0, **cond)
-        if inpaint is not None:
-            result.x0 = smooth_joins(result.x0, inpaint.mask, join_span)
-        raw = run.decode(result)
-        if not pieces:
-            pieces.append(raw)
-        else:
-            pieces.append(_join_window(pieces, raw, held, join_span))
+        if inpaint is None:
+            pieces.append(run.decode(result))
+        else:  # the source is continuous: smooth the join in what the model changed of it
+            kept = x0[..., frames].expand(B, -1, -1)
+            result.x0 = kept + smooth_joins(result.x0 - kept, inpaint.mask, join_span)
+            pieces.append(_join_window(pieces, run.decode(result), held, join_span))
         previous = result.x0
     out = np.concatenate(pieces, axis=1)
     if keep_root:
