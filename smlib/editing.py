@@ -333,6 +333,7 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
         x0 = x0.expand(B, -1, -1).contiguous()
     noise = torch.randn((B, *x0.shape[1:]), generator=torch.Generator().manual_seed(int(seed))).to(device)
     target = path_steps(run, root_of(features)[None]) if root_guidance else None  # [1, 4, T-1]: every row's
+    generator = torch.Generator(device=device).manual_seed(int(seed) + 1)  # the held frames' noise
     pieces, starts = [], transfer_windows(len(features), window, overlap, 2 * run.config.model.time_multiple)
     for k, (start, stop) in enumerate(starts):
         frames = slice(start, stop)
@@ -346,7 +347,7 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
         model = _model(run, guidance, window_target, root_guidance)
         result = style_transfer(run.diffusion, model, x0[..., frames], t0, sampler="ddim",
                                 sampling_steps=sampling_steps, source=source, noise=noise[..., frames],
-                                inpaint=inpaint, clip_x0=clip_x0, **cond)
+                                inpaint=inpaint, generator=generator, clip_x0=clip_x0, **cond)
         if inpaint is None:
             pieces.append(run.decode(result))
         else:  # the source is continuous: smooth the join in what the model changed of it

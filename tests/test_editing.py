@@ -389,6 +389,7 @@ def test_every_edit_stands_on_the_floor(run, bvh_dir, clips):
         raw, placed = make(floor=False), make()
         assert _lowest_toe(placed) >= -1e-6, name
         assert not np.allclose(raw[..., 125], placed[..., 125]), name  # the network's own heights are not on it
+        np.testing.assert_array_equal(np.delete(raw, 125, -1), np.delete(placed, 125, -1), err_msg=name)
     filled = editing.inbetween(run, bvh_dir / SOURCE, 8, 8, sampling_steps=4)
     assert np.array_equal(filled[0, :8], source[:8]) and np.array_equal(filled[0, -8:], source[-8:])
     assert _lowest_toe(filled[:, 24:-24]) >= -1e-6
