@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 
+from smlib.classifiers import resolve_classifiers
 from smlib.config import budget
 from smlib.data import load_dataset
 from smlib.diffusion import SAMPLERS
@@ -13,7 +14,7 @@ from smlib.errors import EvaluationError
 from smlib.editing import Familiarity
 from smlib.evaluate import (
     REFERENCE_SPLITS, WINDOW_CHOICES, evaluate_clips, evaluate_model, evaluate_transfer, format_clips, format_metrics,
-    format_transfer, resolve_classifiers,
+    format_transfer,
 )
 from smlib.files import atomic_write_json
 from smlib.recipe import FINAL_TIMESTEP
