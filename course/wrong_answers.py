@@ -1079,12 +1079,9 @@ no_work(exercises.check_ddim_step, "smlib.diffusion.Diffusion.ddim_step",
         lambda step, x_t, t, t_next, x0_hat, alpha_bar: (step(x_t, t, t_next, x0_hat) if hasattr(step, "__self__")
                                                           else step(_diffusion(), x_t, t, t_next, x0_hat)),
         bound=lambda: _diffusion().ddim_step)
-no_work(exercises.check_sdedit, "smlib.diffusion.Diffusion.style_transfer",
-        lambda transfer, model, x0, t0, steps, alpha_bar, noise, **cond: (
-            transfer(model, x0, t0, sampling_steps=steps, noise=noise, clip_x0=None, **cond)
-            if hasattr(transfer, "__self__") else
-            transfer(model.diffusion, model, x0, t0, sampling_steps=steps, noise=noise, clip_x0=None, **cond)).x0,
-        bound=lambda: _diffusion().style_transfer)
+no_work(exercises.check_sdedit, "smlib.editing.style_transfer",
+        lambda transfer, model, x0, t0, steps, alpha_bar, noise, **cond: transfer(
+            model.diffusion, model, x0, t0, sampling_steps=steps, noise=noise, clip_x0=None, **cond).x0)
 no_work(exercises.check_hold_known, "smlib.diffusion.Diffusion.q_sample",
         lambda q, x, known, mask, alpha_bar_s, noise: torch.lerp(x, known, mask) if alpha_bar_s is None else torch.lerp(
             x, (q if hasattr(q, "__self__") else functools.partial(q, _diffusion()))(
