@@ -1105,3 +1105,364 @@ no_work(exercises.check_leave_style_out, "smlib.data.PreparedData.from_clips",
         lambda from_clips, data, style: from_clips(
             [n for n, st in zip(data.clip_names, data.clip_styles) if st != __import__("smlib.xia", fromlist=["x"]).STYLES.index(style)],
             [c for c, st in zip(data.clips, data.clip_styles) if st != __import__("smlib.xia", fromlist=["x"]).STYLES.index(style)]))
+
+
+
+# ----------------------------------------------------------------------------------------------
+# Derivations, tests, designs and predictions (one exercise per notebook)
+# ----------------------------------------------------------------------------------------------
+
+
+def _axis_quat(axis: str, degrees: float) -> np.ndarray:
+    half = np.radians(degrees) / 2
+    q = np.zeros(4)
+    q[0], q["xyz".index(axis) + 1] = np.cos(half), np.sin(half)
+    return q
+
+
+def _matrix_fk(rotations, root, offsets, parents):
+    """A slow reference written in the test: rotation matrices composed down the chain."""
+    def matrix(q):
+        w, x, y, z = q / np.linalg.norm(q)
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    out = np.zeros((*rotations.shape[:2], 3))
+    for f in range(rotations.shape[0]):
+        glob = {}
+        for j, p in enumerate(parents):
+            if p < 0:
+                glob[j], out[f, j] = matrix(rotations[f, j]), root[f]
+            else:
+                glob[j] = glob[p] @ matrix(rotations[f, j])
+                out[f, j] = out[f, p] + glob[p] @ offsets[j]
+    return out
+
+
+def _fk_test(fk, *, hand=True, random=True, rotate_children=True, translate=True, lengths_only=False,
+             shape_only=False):
+    parents = [-1, 0, 1, 2, 1]
+    offsets = np.array([[0.0, 0, 0], [1, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    if shape_only:
+        got = fk(np.tile([1.0, 0, 0, 0], (2, 5, 1)), np.zeros((2, 3)), offsets, parents)
+        assert np.shape(got) == (2, 5, 3), "wrong shape"
+        return
+    if hand:  # root at (1, 2, 3) turned 90 degrees about y, joint 1 turned 90 degrees about z
+        rotations = np.tile([1.0, 0, 0, 0], (1, 5, 1))
+        rotations[0, 0] = _axis_quat("y", 90)
+        if rotate_children:
+            rotations[0, 1] = _axis_quat("z", 90)
+        root = np.array([[1.0, 2, 3]]) if translate else np.zeros((1, 3))
+        expected = _matrix_fk(rotations, root, offsets, parents)
+        assert np.allclose(fk(rotations, root, offsets, parents), expected, atol=1e-9), "hand-made pose wrong"
+    if random:
+        rng = np.random.default_rng(0)
+        rotations = rng.normal(size=(3, 5, 4))
+        if not rotate_children:
+            rotations[:, 1:] = [1.0, 0, 0, 0]
+        root = rng.normal(size=(3, 3)) if translate else np.zeros((3, 3))
+        got = fk(rotations, root, offsets, parents)
+        if lengths_only:
+            for j, p in enumerate(parents[1:], start=1):
+                assert np.allclose(np.linalg.norm(got[:, j] - got[:, p], axis=-1), np.linalg.norm(offsets[j])), "bones"
+            return
+        assert np.allclose(got, _matrix_fk(rotations, root, offsets, parents), atol=1e-9), "random poses wrong"
+
+
+def _library_fk_test(fk):
+    from smlib.kinematics import forward_kinematics
+
+    rotations = np.random.default_rng(0).normal(size=(2, 3, 4))
+    offsets = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    expected = forward_kinematics(rotations, np.zeros((2, 3)), offsets, [-1, 0, 1])
+    assert np.allclose(fk(rotations, np.zeros((2, 3)), offsets, [-1, 0, 1]), expected)
+
+
+register(exercises.check_fk_test,
+         right=[(_fk_test,), (lambda fk: _fk_test(fk, hand=False),)],
+         wrong={"checks the shape only": (lambda fk: _fk_test(fk, shape_only=True),),
+                "bone lengths only (every bug keeps them)": (lambda fk: _fk_test(fk, hand=False, lengths_only=True),),
+                "only the root rotated": (lambda fk: _fk_test(fk, rotate_children=False),),
+                "the root left at the origin": (lambda fk: _fk_test(fk, translate=False, rotate_children=False),)},
+         library=(_library_fk_test,))
+
+
+def _jump(betas, s, t, *, sqrt=True, from_zero=False, difference=False, shift=0):
+    alpha_bar = torch.cumprod(1 - betas.double(), 0)
+    at = alpha_bar[t]
+    as_ = torch.tensor(1.0, dtype=torch.float64) if s < 0 else alpha_bar[min(s + shift, len(betas) - 1)]
+    if from_zero:
+        as_ = torch.tensor(1.0, dtype=torch.float64)
+    ratio = at / as_
+    scale = (at - as_ + 1) if difference else ratio
+    return (scale.sqrt() if sqrt else scale), (1 - ratio).sqrt()
+
+
+register(exercises.check_jump,
+         right=[(_jump,)],
+         wrong={"q(x_t | x_0) whatever s is": (lambda b, s, t: _jump(b, s, t, from_zero=True),),
+                "scale without the square root": (lambda b, s, t: _jump(b, s, t, sqrt=False),),
+                "alpha_bar_t - alpha_bar_s for the scale": (lambda b, s, t: _jump(b, s, t, difference=True),),
+                "alpha_bar of the step after s": (lambda b, s, t: _jump(b, s, t, shift=1),)},
+         library=(lambda betas, s, t: (__import__("smlib.diffusion", fromlist=["Diffusion"]).Diffusion("linear", len(betas))
+                                       .alphas_cumprod[t].sqrt(), 0.0),))
+
+
+def _loss_weights(alpha_bar, *, eps="snr", v="one_plus_snr"):
+    snr = alpha_bar / (1 - alpha_bar)
+    table = {"snr": snr, "inverse": 1 / snr, "sqrt": snr.sqrt(), "one_plus_snr": 1 + snr, "one": torch.ones_like(snr),
+             "alpha_bar": alpha_bar}
+    return table[eps], table[v]
+
+
+register(exercises.check_loss_weights,
+         right=[(_loss_weights,), (lambda ab: (ab / (1 - ab), 1 / (1 - ab)),)],
+         wrong={"1 / SNR for eps": (lambda ab: _loss_weights(ab, eps="inverse"),),
+                "sqrt(SNR) for eps": (lambda ab: _loss_weights(ab, eps="sqrt"),),
+                "SNR for v too": (lambda ab: _loss_weights(ab, v="snr"),),
+                "v as good as x0 (weight 1)": (lambda ab: _loss_weights(ab, v="one"),)},
+         library=(lambda ab: (__import__("smlib.diffusion", fromlist=["Diffusion"]).Diffusion().snr(), 1 + ab),))
+
+
+def _block_parameters(c_in, c_out, cond_dim, *, biases=True, film_double=True, skip=True, norms=True):
+    conv = 3 * c_in * c_out + 3 * c_out * c_out + (2 * c_out if biases else 0)
+    film = (2 if film_double else 1) * c_out * (cond_dim + (1 if biases else 0))
+    norm = 2 * c_in + 2 * c_out if norms else 0
+    shortcut = c_out * c_in + (c_out if biases else 0) if skip and c_in != c_out else 0
+    return conv + film + norm + shortcut
+
+
+def _receptive_field(layers, *, strides=True, own_stride=False):
+    field, jump = 1, 1
+    for kernel, stride in layers:
+        if own_stride:
+            jump *= stride if strides else 1
+        field += (kernel - 1) * jump
+        if not own_stride:
+            jump *= stride if strides else 1
+    return field
+
+
+def _library_block_parameters(c_in, c_out, cond_dim):
+    from smlib.models import ResBlock
+
+    return sum(p.numel() for p in ResBlock(c_in, c_out, cond_dim, 4).parameters())
+
+
+register(exercises.check_block_facts,
+         right=[(_block_parameters, _receptive_field)],
+         wrong={"no biases counted": (lambda *a: _block_parameters(*a, biases=False), _receptive_field),
+                "FiLM gives one number per channel": (lambda *a: _block_parameters(*a, film_double=False), _receptive_field),
+                "no skip conv when the widths differ": (lambda *a: _block_parameters(*a, skip=False), _receptive_field),
+                "strides ignored": (_block_parameters, lambda l: _receptive_field(l, strides=False)),
+                "each layer's own stride counted": (_block_parameters, lambda l: _receptive_field(l, own_stride=True))},
+         library=(_library_block_parameters, _receptive_field))
+
+
+def _ground(feet, floor, *, how="squared", axis=1, sign=1.0, reduce="mean"):
+    depth = sign * (floor - feet[..., axis])
+    table = {"squared": depth.clamp(min=0).square(), "hinge": torch.relu(depth), "abs": depth.abs(),
+             "softplus": torch.nn.functional.softplus(depth), "step": (depth > 0).to(feet.dtype) + 0 * depth}
+    value = table[how]
+    return value.mean() if reduce == "mean" else value.sum()
+
+
+register(exercises.check_ground_penalty,
+         right=[(_ground,), (lambda f, fl: _ground(f, fl, how="hinge"),)],
+         wrong={"|y - floor| (punishes every lifted foot)": (lambda f, fl: _ground(f, fl, how="abs"),),
+                "softplus (not zero above the floor)": (lambda f, fl: _ground(f, fl, how="softplus"),),
+                "feet above the floor punished (sign flipped)": (lambda f, fl: _ground(f, fl, sign=-1.0),),
+                "a count of sunk feet (no gradient)": (lambda f, fl: _ground(f, fl, how="step"),),
+                "a sum over the batch": (lambda f, fl: _ground(f, fl, reduce="sum"),),
+                "the z axis taken as up": (lambda f, fl: _ground(f, fl, axis=2),)},
+         library=(lambda f, fl: __import__("smlib.losses", fromlist=["foot_skate_loss"]).foot_skate_loss(
+             f, torch.ones(f.shape[0], 4, f.shape[1], dtype=f.dtype)),))
+
+
+class _RecordingModel(torch.nn.Module):
+    """eps_hat = W x_t + c (over channels), remembering the inputs of its last call."""
+
+    def __init__(self, channels: int = 3):
+        super().__init__()
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(0)
+            self.weight = torch.nn.Parameter(0.3 * torch.randn(channels, channels, dtype=torch.float64))
+            self.bias = torch.nn.Parameter(0.1 * torch.randn(channels, 1, dtype=torch.float64))
+        self.seen = []
+
+    def forward(self, x_t, t):
+        self.seen.append((x_t.detach().clone(), t.clone()))
+        return torch.einsum("ij,bjt->bit", self.weight, x_t) + self.bias
+
+
+def _train_step_test(train_step, *, replay=True, two_steps=True, ema=True, target=True, decay_check=True):
+    T, decay, lr = 50, 0.9, 0.1
+    alpha_bar = torch.cumprod(1 - torch.linspace(1e-3, 0.2, T, dtype=torch.float64), 0)
+    x0 = torch.randn(4, 3, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    model = _RecordingModel()
+    start = [p.detach().clone() for p in model.parameters()]
+    averaged = [p.detach().clone() for p in model.parameters()]
+    optimizer = torch.optim.SGD(model.parameters(), lr=lr)
+    draws = torch.Generator().manual_seed(2)
+    for step in range(2 if two_steps else 1):
+        before = [p.detach().clone() for p in model.parameters()]
+        loss = train_step(model, averaged, x0, optimizer, alpha_bar, decay, torch.Generator().manual_seed(3 + step))
+        draws = torch.Generator().manual_seed(3 + step)
+        t = torch.randint(0, T, (4,), generator=draws)
+        noise = torch.randn(x0.shape, generator=draws)
+        x_t = alpha_bar[t].sqrt()[:, None, None] * x0 + (1 - alpha_bar[t]).sqrt()[:, None, None] * noise
+        seen_x, seen_t = model.seen[-1]
+        if replay:
+            assert torch.equal(seen_t, t), "the model was not given the drawn timesteps"
+            assert torch.allclose(seen_x, x_t), "x_t is not sqrt(alpha_bar_t) x0 + sqrt(1 - alpha_bar_t) noise"
+        weight, bias = (p.detach().clone().requires_grad_() for p in before)
+        eps_hat = torch.einsum("ij,bjt->bit", weight, seen_x) + bias
+        wanted = (eps_hat - (noise if target else x0)).square().mean()
+        wanted.backward()
+        assert abs(loss - wanted.item()) < 1e-9, "the returned loss is not mean((eps_hat - noise)^2)"
+        for p, b, g in zip(model.parameters(), before, (weight.grad, bias.grad)):
+            assert torch.allclose(p.detach(), b - lr * g), "the step did not use this step's gradient alone"
+        if ema:
+            for i, p in enumerate(model.parameters()):
+                start[i] = (decay if decay_check else 1 - decay) * start[i] + (1 - (decay if decay_check else 1 - decay)) \
+                    * p.detach()
+                assert torch.allclose(averaged[i], start[i]), "the EMA is not decay e + (1 - decay) p after the step"
+
+
+def _library_train_step_test(train_step):
+    from smlib.train import loss_terms
+
+    loss_terms(None, None, None)
+
+
+register(exercises.check_train_step_test,
+         right=[(_train_step_test,)],
+         wrong={"no replay of the draws": (lambda s: _train_step_test(s, replay=False),),
+                "one step only": (lambda s: _train_step_test(s, two_steps=False),),
+                "the EMA not checked": (lambda s: _train_step_test(s, ema=False),),
+                "the test's EMA keeps 1 - decay": (lambda s: _train_step_test(s, decay_check=False),)},
+         library=(_library_train_step_test,))
+
+
+def _choose_t0(records, method, ceiling, *, same=False, pick="f1", at_least=True, fallback=None, ties="small"):
+    table = {}
+    for r in records:
+        if r["method"] == method and (same or not r["same_style"]):
+            table.setdefault(r["t0"], []).append(r)
+    scored = []
+    for t0, rows in sorted(table.items()):
+        hit = sum(r["style_correct"] for r in rows) / len(rows)
+        kept = sum(r["contact_f1"] for r in rows) / len(rows)
+        scored.append((t0, hit, kept))
+    ok = [s for s in scored if (s[1] >= ceiling if at_least else s[1] > ceiling)]
+    if not ok:
+        return max(scored, key=lambda s: s[1])[0] if fallback == "most_style" else None
+    if pick == "style":
+        return max(ok, key=lambda s: s[1])[0]
+    best = max(s[2] for s in ok)
+    chosen = [s[0] for s in ok if s[2] == best]
+    return min(chosen) if ties == "small" else max(chosen)
+
+
+def _library_choose_t0(records, method, ceiling):
+    from smlib.evaluate import evaluate_transfer
+
+    return evaluate_transfer(None, None)
+
+
+register(exercises.check_choose_t0,
+         right=[(_choose_t0,)],
+         wrong={"same-style transfers counted": (lambda *a: _choose_t0(*a, same=True),),
+                "the most style, not the most footfalls": (lambda *a: _choose_t0(*a, pick="style"),),
+                "the most style when none reaches the ceiling": (lambda *a: _choose_t0(*a, fallback="most_style"),),
+                "a tie goes to the larger t0": (lambda *a: _choose_t0(*a, ties="large"),)},
+         library=(_library_choose_t0,))
+
+
+def _expected_fid(mu1, s1, mu2, s2, n, *, bias=True, c4=True, squared=True, ddof=1):
+    from scipy.special import gammaln
+
+    df = n - 1
+    c = float(np.exp(gammaln(n / 2) - gammaln(df / 2)) * np.sqrt(2 / df)) if c4 else 1.0
+    scale = np.sqrt((n - ddof) / (n - 1))  # E[std with this ddof] / E[std with ddof=1]
+    c *= 1 / scale if ddof == 0 else 1.0
+    mean_term = (mu1 - mu2) ** 2 + ((s1**2 + s2**2) / n if bias else 0.0)
+    var = (s1**2 + s2**2) * ((n - 1) / n if ddof == 0 else 1.0)
+    return mean_term + var - 2 * (c * c if squared else c) * s1 * s2 * (1.0 if ddof == 1 else (n - 1) / n)
+
+
+register(exercises.check_fid_expectation,
+         right=[(_expected_fid,)],
+         wrong={"the population FID (no bias)": (lambda *a: _expected_fid(*a, bias=False, c4=False),),
+                "only the mean term biased": (lambda *a: _expected_fid(*a, c4=False),),
+                "E[s1 s2] with one factor c4": (lambda *a: _expected_fid(*a, squared=False),),
+                "the sample std with ddof=0": (lambda *a: _expected_fid(*a, ddof=0),)},
+         library=(lambda mu1, s1, mu2, s2, n: __import__("smlib.metrics", fromlist=["fid"]).fid(
+             np.random.default_rng(0).normal(mu1, s1, (n, 1)), np.random.default_rng(1).normal(mu2, s2, (n, 1))),))
+
+
+def _seed_pairs(variant, full, half_width, *, paired=True, quantile="t", ddof=1, df_shift=-1, width=1.0):
+    from scipy import stats
+
+    if paired:
+        spread = float(np.std(variant - full, ddof=ddof))
+    else:
+        spread = float(np.sqrt(np.var(variant, ddof=ddof) + np.var(full, ddof=ddof)))
+    n = np.arange(2, 10_000)
+    q = stats.t.ppf(0.975, n + df_shift) if quantile == "t" else stats.norm.ppf(0.975)
+    return int(n[np.argmax(width * q * spread / np.sqrt(n) <= half_width)])
+
+
+register(exercises.check_seed_pairs,
+         right=[(_seed_pairs,)],
+         wrong={"the two models' spreads added (pairing ignored)": (lambda *a: _seed_pairs(*a, paired=False),),
+                "the normal quantile 1.96 instead of t": (lambda *a: _seed_pairs(*a, quantile="z"),),
+                "the pilot's std with ddof=0": (lambda *a: _seed_pairs(*a, ddof=0),),
+                "t with n degrees of freedom": (lambda *a: _seed_pairs(*a, df_shift=0),),
+                "the whole width held to half_width": (lambda *a: _seed_pairs(*a, width=2.0),)},
+         library=(lambda v, f, h: __import__("smlib.ablation", fromlist=["ratio_interval"]).ratio_interval(v, f),))
+
+
+def _designed_betas(*, start=0.0015, end=0.999, steps=20):
+    return torch.tensor(np.geomspace(start, end, steps))
+
+
+def _cosine_betas(steps=20):
+    u = torch.arange(steps + 1, dtype=torch.float64) / steps
+    f = torch.cos((u + 0.008) / 1.008 * torch.pi / 2) ** 2
+    return (1 - f[1:] / f[:-1]).clamp(max=0.999)
+
+
+register(exercises.check_schedule_design,
+         right=[(_designed_betas,)],
+         wrong={"the linear schedule scaled to 20 steps": (lambda: torch.linspace(0.005, 0.999, 20),),
+                "the cosine schedule": (_cosine_betas,),
+                "a chain that never reaches noise": (lambda: _designed_betas(end=0.05),),
+                "the designed schedule run backwards": (lambda: _designed_betas().flip(0),),
+                "40 steps": (lambda: _designed_betas(steps=40),)},
+         library=(lambda: __import__("smlib.diffusion", fromlist=["cosine_beta_schedule"]).cosine_beta_schedule(20),))
+
+
+def _oracle_fk_test(fk, library):
+    rotations = np.random.default_rng(0).normal(size=(2, 3, 4))
+    offsets, root = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]), np.zeros((2, 3))
+    assert np.allclose(fk(rotations, root, offsets, [-1, 0, 1]), library(rotations, root, offsets, [-1, 0, 1]))
+
+
+no_work(exercises.check_fk_test, "smlib.kinematics.forward_kinematics", lambda library, fk: _oracle_fk_test(fk, library))
+no_work(exercises.check_jump, "smlib.diffusion.Diffusion",
+        lambda D, betas, s, t: (D("linear", len(betas)).alphas_cumprod[t].sqrt(), 0.0))
+no_work(exercises.check_loss_weights, "smlib.diffusion.Diffusion", lambda D, ab: (D().snr(), 1 + D().snr()))
+no_work(exercises.check_block_facts, "smlib.models.ResBlock",
+        lambda R, c_in, c_out, cond: sum(p.numel() for p in R(c_in, c_out, cond, 4).parameters()))
+EXERCISES["check_block_facts"]["no_work"] = {label: (answer[0], _receptive_field)
+                                             for label, answer in EXERCISES["check_block_facts"]["no_work"].items()}
+no_work(exercises.check_ground_penalty, "smlib.losses.foot_skate_loss",
+        lambda f, feet, floor: f(feet, torch.ones(feet.shape[0], 4, feet.shape[1], dtype=feet.dtype)))
+no_work(exercises.check_train_step_test, "smlib.train.loss_terms", lambda f, step: f(None, None, None))
+no_work(exercises.check_choose_t0, "smlib.evaluate.evaluate_transfer", lambda f, records, method, ceiling: f(None, None))
+no_work(exercises.check_fid_expectation, "smlib.metrics.fid",
+        lambda f, mu1, s1, mu2, s2, n: f(np.random.default_rng(0).normal(mu1, s1, (n, 1)),
+                                         np.random.default_rng(1).normal(mu2, s2, (n, 1))))
+no_work(exercises.check_seed_pairs, "smlib.ablation.ratio_interval", lambda f, v, full, h: f(v, full))
+no_work(exercises.check_schedule_design, "smlib.diffusion.cosine_beta_schedule", lambda f: f(20))
