@@ -121,6 +121,33 @@ def motion_to_features(
     return (features, positions) if return_positions else features
 
 
+def mirror_features(features: np.ndarray) -> np.ndarray:
+    """The left/right mirror image of feature frames ``[..., T, 128|132]``: the motion reflected
+    through the body's plane ``x = 0`` (the left side is +X), as a new array.
+
+    A reflection ``M = diag(-1, 1, 1)`` turns every rotation ``R`` into ``M R M``, i.e. the
+    quaternion ``(w, x, y, z)`` into ``(w, x, -y, -z)``; each joint then takes its partner's
+    rotation (``skeleton.MIRROR_JOINTS``), root x and the facing yaw change sign, and the left
+    and right contacts swap. Mirroring twice gives the input back. On a skeleton whose right
+    bones are the mirror images of the left ones, forward kinematics of the result is the
+    original's world positions with x negated and left and right swapped; the Xia skeleton's
+    sides differ by up to 0.2 units per bone.
+    """
+    features = np.asarray(features, dtype=np.float64)
+    if features.ndim < 2 or features.shape[-1] not in (N_MOTION, N_FEATURES):
+        raise DataError(f"mirror_features: features of shape {features.shape}; expected [..., T, {N_MOTION}] "
+                        f"or [..., T, {N_FEATURES}]")
+    quats = features[..., ROTATION_CHANNELS].reshape(*features.shape[:-1], skeleton.N_JOINTS, 4)
+    quats = quats[..., list(skeleton.MIRROR_JOINTS), :] * np.array([1.0, 1.0, -1.0, -1.0])
+    mirrored = features.copy()
+    mirrored[..., ROTATION_CHANNELS] = quats.reshape(*features.shape[:-1], -1)
+    mirrored[..., POSITION_CHANNELS.start] *= -1.0
+    mirrored[..., YAW_CHANNEL] = np.pi - (np.pi + features[..., YAW_CHANNEL]) % (2 * np.pi)  # -yaw in (-pi, pi]
+    if features.shape[-1] == N_FEATURES:
+        mirrored[..., CONTACT_CHANNELS] = features[..., CONTACT_CHANNELS][..., list(skeleton.MIRROR_CONTACTS)]
+    return mirrored
+
+
 def features_to_motion(features: np.ndarray, frame_time: float = 1.0 / 30.0) -> Motion:
     """A :class:`~smlib.bvh.Motion` on the CMU skeleton from features ``[T, 128]`` or ``[T, 132]``.
 

@@ -68,6 +68,11 @@ class TrainConfig:
     clip_x0: float = 5.0  # the discriminator sees real and estimated x0 clamped to +-5 z-scores (B14)
     physical_weighting: str = "alpha_bar"  # "alpha_bar" | "snr" | "none": see train.loss_terms
     grad_clip: float = 0.0  # max gradient norm; 0 = off (the paper clips nothing)
+    # data augmentation and D regularisation (windows.augmented_windows, train.r1_penalty); all off
+    # by default, which is the stride-8 window set of the reference
+    random_crops: bool = False  # a window at every start frame of a clip, not every 8th
+    mirror: bool = False  # each window's left/right mirror image too (features.mirror_features)
+    r1_gamma: float = 0.0  # R1 penalty on D's gradient at real clips, gamma / 2 * E|grad|^2; 0 = off
     max_steps: int = 1000  # optimiser steps
     checkpoint_every: int = 500
     log_every: int = 10
@@ -123,6 +128,8 @@ class TrainConfig:
         for name, value in positive.items():
             if not value > 0:
                 raise SmlibError(f"TrainConfig.{name}={value!r}; expected a positive number")
+        if not self.r1_gamma >= 0.0:
+            raise SmlibError(f"TrainConfig.r1_gamma={self.r1_gamma!r}; expected a number >= 0 (0 = off)")
         if not 0.0 < self.ema_decay <= 1.0:
             raise SmlibError(f"TrainConfig.ema_decay={self.ema_decay!r}; expected 0 < decay <= 1")
         for name in ("p_drop_style", "p_drop_content"):
@@ -171,6 +178,11 @@ def apply_switches(cfg: TrainConfig, *, no_foot: bool = False, no_root: bool = F
 
 def config_differences(saved: dict[str, Any], current: dict[str, Any],
                        ignore: tuple[str, ...] = RESUMABLE_KEYS) -> list[str]:
-    """``"key: saved vs current"`` for every top-level key of two ``to_dict()`` configs that differs."""
+    """``"key: saved vs current"`` for every top-level key of two ``to_dict()`` configs that differs.
+
+    A key the saved config lacks (it predates the setting) counts as that setting's default."""
+    defaults = {f.name: getattr(TrainConfig(), f.name) for f in dataclasses.fields(TrainConfig)
+                if f.name not in ("model", "losses")}
+    saved = {**{k: v for k, v in defaults.items() if k not in saved}, **saved}
     keys = sorted((set(saved) | set(current)) - set(ignore))
     return [f"{k}: checkpoint {saved.get(k)!r} vs now {current.get(k)!r}" for k in keys if saved.get(k) != current.get(k)]

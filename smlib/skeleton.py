@@ -73,6 +73,12 @@ FOOT_JOINTS: tuple[int, int, int, int] = (4, 5, 9, 10)
 #: "shoulders", but chosen indices 2, 6, 14, 18 are the knees and the elbows.
 KNEES: tuple[int, int] = (3, 8)  # LeftLeg, RightLeg
 ELBOWS: tuple[int, int] = (19, 26)  # LeftForeArm, RightForeArm
+#: Each joint's mirror partner across the body's left/right plane (the ``Left*`` and ``Right*``
+#: joints swap, the spine and head map to themselves): ``features.mirror_features`` uses it.
+MIRROR_JOINTS: tuple[int, ...] = (0, 6, 7, 8, 9, 10, 1, 2, 3, 4, 5, 11, 12, 13, 14, 15, 16,
+                                  24, 25, 26, 27, 28, 29, 30, 17, 18, 19, 20, 21, 22, 23)  # fmt: skip
+#: Contact channels in mirror order (left ankle, left toe, right ankle, right toe swapped).
+MIRROR_CONTACTS: tuple[int, int, int, int] = (2, 3, 0, 1)
 #: Joints whose rotation is the identity in every Xia frame (their 20 channels never vary).
 CONSTANT_JOINTS: tuple[int, ...] = (16, 22, 23, 29, 30)
 

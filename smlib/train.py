@@ -50,7 +50,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from smlib import losses
-from smlib.data import PreparedData, load_dataset
+from smlib.data import PreparedData, XiaDataset, load_dataset
 from smlib.diffusion import Diffusion, drop_labels
 from smlib.features import foot_positions
 from smlib.errors import CheckpointError, DataError, SmlibError, TrainingError  # noqa: F401 (re-exported)
@@ -59,6 +59,7 @@ from smlib.layout import n_diffused, to_diffused
 from smlib.models import Denoiser, Discriminator, ModelConfig
 from smlib.normalize import Normalizer
 from smlib.skeleton import FOOT_JOINTS
+from smlib.windows import augmented_windows
 from smlib.recipe import (  # noqa: F401  (re-exported: smlib.train was their home)
     BASELINES, PHYSICAL_WEIGHTINGS, PRESETS, RESUMABLE_KEYS, TIMESTEP_SAMPLING, TrainConfig, apply_switches,
     apply_variant, config_differences,
@@ -114,9 +115,18 @@ class EpochBatches:
         return self._shard[batch * self.batch_size : (batch + 1) * self.batch_size]
 
 
-def _training_tensors(data: PreparedData) -> dict[str, torch.Tensor]:
-    """All training windows, stacked: ``x [N,128,T]``, ``contacts [N,4,T]``, ``style/content [N]``."""
-    dataset = data.dataset("train")
+def _training_tensors(data: PreparedData, cfg: TrainConfig | None = None) -> dict[str, torch.Tensor]:
+    """All training windows, stacked: ``x [N,128,T]``, ``contacts [N,4,T]``, ``style/content [N]``.
+
+    With ``cfg.random_crops`` or ``cfg.mirror`` they are ``windows.augmented_windows`` of the
+    training clips, normalised by the data's normaliser (fit on the stride-8 windows)."""
+    if cfg is not None and (cfg.random_crops or cfg.mirror):
+        windows = augmented_windows(data.clips, data.clip_styles, data.clip_contents,
+                                    np.flatnonzero(data.clip_split == "train"), crops=cfg.random_crops,
+                                    mirror=cfg.mirror, quaternion_signs=data.quaternion_signs)
+        dataset = XiaDataset(windows, data.normalizer)
+    else:
+        dataset = data.dataset("train")
     return {"x": dataset.x, "contacts": dataset.contacts, "style": dataset.styles,
             "content": dataset.contents}
 
@@ -279,12 +289,29 @@ def loss_terms(parts: _Parts, batch: dict[str, torch.Tensor], generator: torch.G
     parts.disc_core.requires_grad_(True)
     terms["adversarial"] = losses.generator_adversarial_loss(d_fake.float())  # (D(fake)-1)^2, B2
 
+    if cfg.r1_gamma > 0:  # D's gradient at the real clips is penalised: they become leaves
+        real = tuple(None if r is None else r.detach().requires_grad_(True) for r in real)
     both = [None if r is None else torch.cat([r, f.detach()]) for r, f in zip(real, fake)]
     with _autocast(parts):
         d_both = parts.disc(*both, torch.cat([style, style]), torch.cat([content, content]))
     d_real, d_fake_detached = d_both.float().chunk(2)
-    return terms, {"loss": losses.discriminator_loss(d_real, d_fake_detached),
-                   "real": d_real.detach().mean(), "fake": d_fake_detached.detach().mean()}
+    disc = {"loss": losses.discriminator_loss(d_real, d_fake_detached),
+            "real": d_real.detach().mean(), "fake": d_fake_detached.detach().mean()}
+    if cfg.r1_gamma > 0:
+        disc["r1"] = r1_penalty(d_real, [r for r in real if r is not None], cfg.r1_gamma)
+    return terms, disc
+
+
+def r1_penalty(d_real: torch.Tensor, inputs: list[torch.Tensor], gamma: float) -> torch.Tensor:
+    """R1 (Mescheder et al. 2018): ``gamma / 2 * E_clips |grad_inputs mean_patches D(real)|^2``.
+
+    ``d_real [B, P]``: D's patch scores of the real clips; ``inputs``: the real tensors D saw
+    (``[B, C, T]`` each, leaves that require grad). The graph is kept, so the penalty trains D:
+    it flattens D around the training clips, so that it cannot single them out by memory.
+    """
+    grads = torch.autograd.grad(d_real.mean(dim=1).sum(), inputs, create_graph=True)
+    squared = sum(g.pow(2).flatten(1).sum(dim=1) for g in grads)  # [B]
+    return 0.5 * gamma * squared.mean()
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -414,7 +441,7 @@ def train(cfg: TrainConfig, data: PreparedData | str | os.PathLike, out_dir: str
     if not isinstance(data, PreparedData):
         data = load_dataset(data, progress=progress)
     out_dir = Path(out_dir)
-    tensors = _training_tensors(data)
+    tensors = _training_tensors(data, cfg)
     n_channels = n_diffused(len(data.normalizer.active), cfg.model.multitask)
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, n_channels=n_channels))
     _check_labels(tensors, cfg.model)
@@ -540,6 +567,7 @@ def _run(cfg: TrainConfig, data: PreparedData, tensors: dict[str, torch.Tensor],
     parts, start = _build(cfg, data.normalizer, device, world, ckpt)
     tensors = {k: v.to(device) for k, v in tensors.items()}
     disc_columns = ["disc", "d_real", "d_fake"] if parts.disc is not None else []
+    disc_columns += ["r1"] if parts.disc is not None and cfg.r1_gamma > 0 else []
     columns = [*cfg.active_terms(), "total", *disc_columns]
     is_writer = rank == 0
     history = _History(out_dir / "history.csv" if is_writer else None, columns)
@@ -563,7 +591,7 @@ def _run(cfg: TrainConfig, data: PreparedData, tensors: dict[str, torch.Tensor],
             total, _ = losses.total_loss(terms, cfg.losses)
 
             logged = {**terms, "total": total, "disc": disc.get("loss"), "d_real": disc.get("real"),
-                      "d_fake": disc.get("fake")}
+                      "d_fake": disc.get("fake"), "r1": disc.get("r1")}
             values = torch.stack([logged[c].detach().float() for c in columns])
             if world > 1:  # every rank sees the same values, so all stop together on a NaN
                 dist.all_reduce(values)
@@ -575,7 +603,8 @@ def _run(cfg: TrainConfig, data: PreparedData, tensors: dict[str, torch.Tensor],
                         if saved_step is not None else "no checkpoint was written")
                 raise TrainingError(f"step {step + 1}: non-finite loss term(s) {', '.join(bad)}; "
                                     f"training stopped; {kept}")
-            _update(parts, total, disc.get("loss"), step)
+            d_loss = disc["loss"] + disc["r1"] if "r1" in disc else disc.get("loss")
+            _update(parts, total, d_loss, step)
 
             history.add(values)
             done = step + 1

@@ -18,6 +18,7 @@ from typing import Sequence
 import numpy as np
 
 from smlib.errors import DataError
+from smlib.features import mirror_features
 from smlib.layout import N_FEATURES, N_ROTATION
 from smlib.rotations import fix_quaternion_signs
 
@@ -148,3 +149,43 @@ def window_clips(
     if quaternion_signs == "continuous":
         windows = continuous_quaternion_signs(windows)
     return WindowSet(windows, styles[owner], contents[owner], owner, padded)
+
+
+def crop_windows(clip: np.ndarray, window: int = WINDOW) -> np.ndarray:
+    """Every ``window``-frame slice of a clip ``[N, C]`` that lies inside it, one per start frame:
+    ``[N - window + 1, window, C]`` (none if the clip is shorter than ``window``)."""
+    if clip.ndim != 2:
+        raise DataError(f"crop_windows expects a clip [N, C], got shape {clip.shape}")
+    if len(clip) < window:
+        return np.zeros((0, window, clip.shape[1]), clip.dtype)
+    return np.lib.stride_tricks.sliding_window_view(clip, window, axis=0).transpose(0, 2, 1)
+
+
+def augmented_windows(
+    clips: Sequence[np.ndarray], styles: np.ndarray, contents: np.ndarray, indices: np.ndarray, *,
+    crops: bool = False, mirror: bool = False, quaternion_signs: str = "continuous",
+) -> WindowSet:
+    """Training windows of the clips ``indices`` with the data augmentation levers of the recipe.
+
+    ``crops=False, mirror=False`` is ``window_clips``. ``crops=True`` starts a window at every
+    frame of a clip, not every 8th (``crop_windows``), and keeps the reference's padded edge
+    windows, so short clips (under 32 frames) still count: a superset of ``window_clips``' windows.
+    ``mirror=True`` adds the left/right mirror image of every window (``features.mirror_features``),
+    labelled like the original (a mirrored style stays the same style).
+    """
+    base = window_clips(clips, styles, contents, indices, quaternion_signs)
+    if crops:
+        parts = [crop_windows(clips[i]) for i in indices]
+        owner = np.repeat(np.asarray(indices, np.int64), [len(p) for p in parts])
+        full = np.concatenate(parts) if parts else np.zeros((0, WINDOW, N_FEATURES))
+        if quaternion_signs == "continuous":
+            full = continuous_quaternion_signs(full)
+        edges = base.subset(base.padded)
+        base = WindowSet(np.concatenate([full, edges.windows]), np.concatenate([styles[owner], edges.styles]),
+                         np.concatenate([contents[owner], edges.contents]), np.concatenate([owner, edges.clips]),
+                         np.concatenate([np.zeros(len(full), bool), edges.padded]))
+    if mirror:
+        base = WindowSet(np.concatenate([base.windows, mirror_features(base.windows)]),
+                         np.tile(base.styles, 2), np.tile(base.contents, 2), np.tile(base.clips, 2),
+                         np.tile(base.padded, 2))
+    return base
