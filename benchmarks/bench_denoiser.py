@@ -43,8 +43,10 @@ D_TIMESTEPS = (0, 25, 100, 250, 500, 750, 999)
 
 
 @torch.no_grad()
-def discriminator_scores(run_dir: Path, data, timesteps=D_TIMESTEPS, seed: int = 0) -> dict:
-    """D's mean scores: real training windows, real held-out windows, estimates at each level."""
+def discriminator_scores(run_dir: Path, data, timesteps=D_TIMESTEPS, seed: int = 0, split: str = "heldout") -> dict:
+    """D's mean scores: real training windows, real windows of ``split`` ("heldout" or
+    "validation": clips D never saw), estimates at each level, and ``d_gap``, the training
+    windows' score minus the unseen ones' (how much D tells the clips it was trained on apart)."""
     run = load_run(run_dir)
     state = load_checkpoint(run_dir)  # the full checkpoint: D and the online weights
     if "disc" not in state:
@@ -75,9 +77,12 @@ def discriminator_scores(run_dir: Path, data, timesteps=D_TIMESTEPS, seed: int =
         contacts = hard_contacts(out["contacts"]) if multitask else None
         return float(disc(*discriminator_input(x0_hat, root, contacts, clip, multitask), style, content).mean())
 
-    return {"windows": f"training windows ({len(data.train)})", "heldout_windows": f"held-out windows ({len(data.heldout)})",
+    unseen = "heldout" if split == "heldout" else split
+    d_real, d_unseen = judge("train", None), judge(unseen, None)
+    return {"windows": f"training windows ({len(data.train)})",
+            f"{unseen}_windows": f"{split} windows ({len(data.windows(unseen))})",
             "fake": "the one-step estimate x0_hat of each training window noised to level t, shown to D as in training",
-            "d_real": judge("train", None), "d_heldout_real": judge("heldout", None),
+            "d_real": d_real, f"d_{unseen}_real": d_unseen, "d_gap": d_real - d_unseen,
             "d_fake_by_t": {str(t): judge("train", t) for t in timesteps}}
 
 
@@ -87,15 +92,18 @@ def main() -> None:
     parser.add_argument("--discriminator", action="store_true", help="score D instead (needs a full run folder)")
     parser.add_argument("--label", default="this model", help="the entry of the x0-error file to write")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--split", choices=("heldout", "validation"), default="heldout",
+                        help="--discriminator: the unseen real windows (validation: a run trained with --validation)")
     parser.add_argument("--out", help="write the result here (JSON)")
     args = parser.parse_args()
-    data = load_dataset(None, progress=False)
+    data = load_dataset(None, validation=args.split == "validation", progress=False)
     name = "pretrained/cpu" if args.checkpoint is None else Path(args.checkpoint).name
     if args.discriminator:
         if args.checkpoint is None:
             raise SystemExit("--discriminator needs --checkpoint RUN_DIR (the training run, which keeps D)")
-        result = {"checkpoint": name, **discriminator_scores(Path(args.checkpoint), data, seed=args.seed)}
-        print(f"D(real train) {result['d_real']:.3f}  D(real held-out) {result['d_heldout_real']:.3f}  "
+        result = {"checkpoint": name, **discriminator_scores(Path(args.checkpoint), data, seed=args.seed,
+                                                             split=args.split)}
+        print(f"D(real train) {result['d_real']:.3f}  D(real {args.split}) {result[f'd_{args.split}_real']:.3f}  "
               + "  ".join(f"D(x0_hat, t={t}) {v:.3f}" for t, v in result["d_fake_by_t"].items()))
     else:
         reference = data.heldout.unpadded()

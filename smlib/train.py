@@ -119,10 +119,11 @@ def _training_tensors(data: PreparedData, cfg: TrainConfig | None = None) -> dic
     """All training windows, stacked: ``x [N,128,T]``, ``contacts [N,4,T]``, ``style/content [N]``.
 
     With ``cfg.random_crops`` or ``cfg.mirror`` they are ``windows.augmented_windows`` of the
-    training clips, normalised by the data's normaliser (fit on the stride-8 windows)."""
+    clips the training windows come from, normalised by the data's normaliser (fit on the
+    stride-8 windows)."""
     if cfg is not None and (cfg.random_crops or cfg.mirror):
         windows = augmented_windows(data.clips, data.clip_styles, data.clip_contents,
-                                    np.flatnonzero(data.clip_split == "train"), crops=cfg.random_crops,
+                                    np.unique(data.train.clips), crops=cfg.random_crops,
                                     mirror=cfg.mirror, quaternion_signs=data.quaternion_signs)
         dataset = XiaDataset(windows, data.normalizer)
     else:

@@ -172,3 +172,42 @@ def test_bad_inputs() -> None:
         motion_to_features(motion)
     with pytest.raises(DataError, match=r"expected \[T, 128\] or \[T, 132\]"):
         features_to_motion(np.zeros((10, 127)))
+
+
+def _symmetric_offsets() -> np.ndarray:
+    """The Xia bones with every right bone the mirror image of its left partner and the spine in x = 0."""
+    offsets = np.array(skeleton.OFFSETS)
+    partner = np.array(skeleton.MIRROR_JOINTS)
+    offsets[partner == np.arange(len(partner)), 0] = 0.0
+    left = [j for j, name in enumerate(skeleton.JOINT_NAMES) if name.startswith(("L", "Left"))]
+    offsets[partner[left]] = offsets[left] * np.array([-1.0, 1.0, 1.0])
+    return offsets
+
+
+def _world(features: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    from smlib.kinematics import forward_kinematics
+    from smlib.rotations import quat_mul, quat_normalize
+
+    rotations = quat_normalize(features[:, :124].reshape(len(features), 31, 4))
+    rotations[:, 0] = quat_normalize(quat_mul(yaw_quat(features[:, 127]), rotations[:, 0]))
+    return forward_kinematics(rotations, features[:, 124:127], offsets, skeleton.PARENTS)
+
+
+def test_mirror_reflects_the_world_positions_and_swaps_the_sides(computed) -> None:
+    from smlib.features import mirror_features
+
+    clip = max((features for features, _ in computed.values()), key=lambda f: np.ptp(f[:, 127]))  # turns most
+    mirrored = mirror_features(clip)
+    np.testing.assert_allclose(mirror_features(mirrored), clip, atol=1e-12)  # an involution
+    offsets = _symmetric_offsets()
+    expected = _world(clip, offsets)[:, list(skeleton.MIRROR_JOINTS)] * np.array([-1.0, 1.0, 1.0])
+    np.testing.assert_allclose(_world(mirrored, offsets), expected, atol=1e-9)
+    # the contacts of the mirrored motion, recomputed from its positions, are the swapped ones
+    np.testing.assert_array_equal(foot_contacts(_world(mirrored, offsets)),
+                                  foot_contacts(_world(clip, offsets))[:, list(skeleton.MIRROR_CONTACTS)])
+    np.testing.assert_array_equal(mirrored[:, 128:], clip[:, 128:][:, [2, 3, 0, 1]])
+    assert not np.allclose(mirrored[:, :124], clip[:, :124])
+    yaw = mirror_features(np.concatenate([np.zeros((3, 127)), [[np.pi], [-0.5], [0.0]]], axis=1))[:, 127]
+    np.testing.assert_allclose(yaw, [np.pi, 0.5, 0.0])  # -yaw, kept in (-pi, pi]
+    with pytest.raises(DataError, match=r"mirror_features: features of shape \(5, 100\)"):
+        mirror_features(np.zeros((5, 100)))

@@ -57,3 +57,17 @@ def test_switches_and_baselines_choose_the_terms():
     with pytest.raises(SmlibError, match="valid baselines: ddpm, findlay"):
         T.apply_switches(cfg, baseline="mdm")
 
+
+
+def test_augmentation_levers_default_off_and_old_configs_still_resume():
+    cfg = T.TrainConfig.preset("cpu")
+    assert (cfg.random_crops, cfg.mirror, cfg.r1_gamma) == (False, False, 0.0)
+    saved = cfg.to_dict()
+    for key in ("random_crops", "mirror", "r1_gamma"):
+        del saved[key]  # a config written before the levers existed
+    assert T.TrainConfig.from_dict(saved) == cfg
+    assert T.config_differences(saved, cfg.to_dict()) == []
+    changed = dataclasses.replace(cfg, mirror=True).to_dict()
+    assert T.config_differences(saved, changed) == ["mirror: checkpoint False vs now True"]
+    with pytest.raises(SmlibError, match="r1_gamma=-1.0"):
+        dataclasses.replace(cfg, r1_gamma=-1.0).validate()

@@ -353,3 +353,31 @@ def test_set_overrides_reach_nested_fields_and_name_bad_keys():
         T.apply_overrides(T.TrainConfig(), ["model.widht=3"])
     with pytest.raises(SmlibError, match="expected KEY=VALUE"):
         T.apply_overrides(T.TrainConfig(), ["model.width"])
+
+
+def test_augmented_runs_resume_bit_for_bit_and_see_more_windows(small, tmp_path):
+    """Every-frame crops, mirror images and R1: the draws stay a function of (seed, rank, step)."""
+    cfg = tiny_config(max_steps=4, checkpoint_every=2, random_crops=True, mirror=True, r1_gamma=5.0)
+    plain, augmented = T._training_tensors(small), T._training_tensors(small, cfg)
+    assert len(augmented["x"]) > 4 * len(plain["x"])  # 16 stride-8 windows -> every start, twice
+    T.train(cfg, small, tmp_path / "straight", progress=False)
+    T.train(dataclasses.replace(cfg, max_steps=2), small, tmp_path / "resumed", progress=False)
+    history = T.train(cfg, small, tmp_path / "resumed", resume=True, progress=False)
+    a, b = (T.load_checkpoint(tmp_path / name) for name in ("straight", "resumed"))
+    for key in ("model", "ema", "disc", "opt", "disc_opt"):
+        assert states_equal(a[key], b[key]), key
+    assert np.all(np.array(history["r1"]) > 0)
+    off = T.load_checkpoint(T.train(dataclasses.replace(cfg, r1_gamma=0.0), small, tmp_path / "off",
+                                    progress=False) and tmp_path / "off")
+    assert not states_equal(a["disc"], off["disc"])  # the penalty trains D
+
+
+def test_r1_penalty_is_half_gamma_times_the_squared_input_gradient():
+    weight = torch.tensor([[0.5, -2.0], [1.0, 0.0]])  # D(x) = per-patch x^T w, two patches
+    x = torch.randn(3, 2, 2, requires_grad=True)
+    d_real = (x * weight).sum(dim=1)  # [B, 2 patches]
+    penalty = T.r1_penalty(d_real, [x], gamma=4.0)
+    # grad of the patch mean is w / 2 for every clip: |w / 2|^2 = (0.25 + 4 + 1) / 4
+    assert penalty.item() == pytest.approx(0.5 * 4.0 * 5.25 / 4)
+    penalty.backward()  # create_graph: the penalty itself has a gradient (here none on x: D is linear)
+    assert x.grad is not None and torch.count_nonzero(x.grad) == 0

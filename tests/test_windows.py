@@ -85,3 +85,32 @@ def test_window_clips_label_each_window_and_its_padding():
     assert sets.padded.tolist() == W.padded_windows(70).tolist() + W.padded_windows(40).tolist()
     unpadded = sets.unpadded()
     assert len(unpadded) == int((~sets.padded).sum()) and not unpadded.padded.any()
+
+
+def test_crop_windows_start_at_every_frame_inside_the_clip():
+    clip = synthetic_clip(40, 0)
+    crops = W.crop_windows(clip)
+    assert crops.shape == (9, 32, clip.shape[1])
+    for start in (0, 3, 8):
+        np.testing.assert_array_equal(crops[start], clip[start : start + 32])
+    assert W.crop_windows(synthetic_clip(31, 0)).shape == (0, 32, clip.shape[1])
+
+
+def test_augmented_windows_hold_the_reference_windows_and_their_mirror_images():
+    from smlib.features import mirror_features
+
+    clips = [synthetic_clip(n, i) for i, n in enumerate([20, 45, 70])]
+    args = (clips, np.array([3, 5, 6]), np.array([0, 1, 2]), np.array([0, 2]))
+    reference = W.window_clips(*args, quaternion_signs="as_is")
+    plain = W.augmented_windows(*args, quaternion_signs="as_is")
+    np.testing.assert_array_equal(plain.windows, reference.windows)  # no lever: the reference's windows
+    crops = W.augmented_windows(*args, crops=True, quaternion_signs="as_is")
+    assert len(crops) == (70 - 31) + int(reference.padded.sum())  # every start of the long clip + the padded edges
+    assert sorted(crops.clips.tolist()) == sorted([2] * 39 + reference.clips[reference.padded].tolist())
+    for window in reference.windows:  # a superset of the stride-8 windows
+        assert np.any(np.all(crops.windows == window, axis=(1, 2)))
+    both = W.augmented_windows(*args, crops=True, mirror=True, quaternion_signs="as_is")
+    half = len(crops)
+    assert len(both) == 2 * half and both.styles.tolist() == 2 * crops.styles.tolist()
+    np.testing.assert_allclose(both.windows[half:], mirror_features(crops.windows))
+    np.testing.assert_array_equal(both.padded, np.tile(crops.padded, 2))
