@@ -10,6 +10,8 @@ gradient of a conv with G groups G times over, which for the denoiser's per-clip
 G = batch x channels, inflated the count eightfold). Peak memory: the subprocess's max RSS (and CUDA peak allocation on a GPU).
 
     python benchmarks/bench_training.py [--data DIR_OR_NPZ] [--steps 20] [--warmup 5]
+    python benchmarks/bench_training.py --presets cpu --steps 60 --rounds 3 \
+        --compare random_crops=true --compare mirror=true      # the preset as is and changed, alternating
 
 On a CPU-only machine the ``gpu`` preset (~20M parameters, batch 128) is timed for fewer steps
 (``--gpu-steps``, default 2) because one of its steps takes seconds.
@@ -60,15 +62,16 @@ def grouped_conv_backward_flop(grad_out_shape, x_shape, w_shape, bias, stride, p
     return forward * (int(output_mask[0]) + int(output_mask[1]))
 
 
-def measure(preset: str, data_path: str | None, steps: int, warmup: int) -> dict:
-    """One preset: throughput, FLOPs per step, parameters, peak memory (run in a subprocess)."""
+def measure(preset: str, data_path: str | None, steps: int, warmup: int, overrides: list[str] = ()) -> dict:
+    """One preset (with ``--set``-style ``overrides``): throughput, FLOPs per step, parameters,
+    peak memory (run in a subprocess)."""
     from smlib.data import load_dataset
     from smlib.diffusion import Diffusion
     from smlib.models import Denoiser, Discriminator, count_parameters
-    from smlib.train import TrainConfig, train
+    from smlib.train import TrainConfig, apply_overrides, train
 
     data = load_dataset(data_path, progress=False)
-    cfg = TrainConfig.preset(preset)
+    cfg = apply_overrides(TrainConfig.preset(preset), list(overrides))
     cfg = dataclasses.replace(cfg, max_steps=warmup + steps, log_every=warmup,
                               checkpoint_every=10**9)
     if steps % warmup:  # rows of `warmup` steps each: the first is the warm-up
@@ -84,7 +87,7 @@ def measure(preset: str, data_path: str | None, steps: int, warmup: int) -> dict
         train(dataclasses.replace(cfg, max_steps=1), data, Path(tmp) / "run", progress=False)
     model_cfg = dataclasses.replace(cfg.model, n_channels=len(data.normalizer.active))
     result = {
-        "preset": preset, "batch": cfg.batch_size, "steps": steps,
+        "preset": preset + "".join(f" {o}" for o in overrides), "batch": cfg.batch_size, "steps": steps,
         "params": count_parameters(Denoiser(model_cfg, Diffusion(cfg.schedule, cfg.num_timesteps))),
         "disc_params": count_parameters(Discriminator(model_cfg)),
         "clips_per_s": clips_per_s, "ms_per_step": 1000 * cfg.batch_size / clips_per_s,
@@ -105,10 +108,14 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--gpu-steps", type=int, default=2, help="timed steps of the gpu preset on CPU")
     parser.add_argument("--presets", default="cpu,gpu")
+    parser.add_argument("--compare", action="append", default=[], metavar="KEY=VALUE",
+                        help="also time each preset with these config overrides (repeatable), alternating")
+    parser.add_argument("--rounds", type=int, default=1, help="times each preset (and its --compare) runs")
+    parser.add_argument("--set", action="append", default=[], help=argparse.SUPPRESS)
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
-        print(json.dumps(measure(args.worker, args.data, args.steps, args.warmup)))
+        print(json.dumps(measure(args.worker, args.data, args.steps, args.warmup, args.set)))
         return
 
     device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -118,15 +125,19 @@ def main() -> None:
               "(try OMP_NUM_THREADS=1, or rerun on a quiet machine)")
     peak = matmul_gflops(device=device)
     rows = []
-    for preset in args.presets.split(","):
-        steps = args.gpu_steps if preset == "gpu" and device == "cpu" else args.steps
-        warmup = min(args.warmup, steps) if preset == "gpu" and device == "cpu" else args.warmup
-        command = [sys.executable, __file__, "--worker", preset, "--steps", str(steps),
-                   "--warmup", str(warmup)] + (["--data", args.data] if args.data else [])
-        done = subprocess.run(command, capture_output=True, text=True)
-        if done.returncode:
-            sys.exit(f"{preset} preset failed:\n{done.stderr[-2000:]}")
-        rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    variants = [[]] + ([args.compare] if args.compare else [])
+    for _ in range(args.rounds):
+        for preset in args.presets.split(","):
+            steps = args.gpu_steps if preset == "gpu" and device == "cpu" else args.steps
+            warmup = min(args.warmup, steps) if preset == "gpu" and device == "cpu" else args.warmup
+            for overrides in variants:
+                command = [sys.executable, __file__, "--worker", preset, "--steps", str(steps),
+                           "--warmup", str(warmup), *(f"--set={o}" for o in overrides)]
+                command += ["--data", args.data] if args.data else []
+                done = subprocess.run(command, capture_output=True, text=True)
+                if done.returncode:
+                    sys.exit(f"{preset} preset failed:\n{done.stderr[-2000:]}")
+                rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
 
     print(f"device {device}, {rows[0]['threads']} torch threads, "
           f"{2048}x{2048} matmul: {peak:.1f} GFLOP/s")

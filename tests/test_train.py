@@ -367,17 +367,16 @@ def test_augmented_runs_resume_bit_for_bit_and_see_more_windows(small, tmp_path)
     for key in ("model", "ema", "disc", "opt", "disc_opt"):
         assert states_equal(a[key], b[key]), key
     assert np.all(np.array(history["r1"]) > 0)
-    off = T.load_checkpoint(T.train(dataclasses.replace(cfg, r1_gamma=0.0), small, tmp_path / "off",
-                                    progress=False) and tmp_path / "off")
-    assert not states_equal(a["disc"], off["disc"])  # the penalty trains D
+    T.train(dataclasses.replace(cfg, r1_gamma=0.0), small, tmp_path / "off", progress=False)
+    assert not states_equal(a["disc"], T.load_checkpoint(tmp_path / "off")["disc"])  # the penalty trains D
 
 
 def test_r1_penalty_is_half_gamma_times_the_squared_input_gradient():
-    weight = torch.tensor([[0.5, -2.0], [1.0, 0.0]])  # D(x) = per-patch x^T w, two patches
+    weight = torch.tensor([[0.5, -2.0], [1.0, 0.0]], requires_grad=True)  # D(x) = per-patch x^T w, 2 patches
     x = torch.randn(3, 2, 2, requires_grad=True)
     d_real = (x * weight).sum(dim=1)  # [B, 2 patches]
     penalty = T.r1_penalty(d_real, [x], gamma=4.0)
-    # grad of the patch mean is w / 2 for every clip: |w / 2|^2 = (0.25 + 4 + 1) / 4
+    # the patch mean's gradient is w / 2 for every clip: |w / 2|^2 = (0.25 + 4 + 1) / 4
     assert penalty.item() == pytest.approx(0.5 * 4.0 * 5.25 / 4)
-    penalty.backward()  # create_graph: the penalty itself has a gradient (here none on x: D is linear)
-    assert x.grad is not None and torch.count_nonzero(x.grad) == 0
+    penalty.backward()  # the graph is kept, so the penalty trains D: d/dw (gamma / 2 |w / 2|^2) = gamma w / 4
+    torch.testing.assert_close(weight.grad, weight.detach())
