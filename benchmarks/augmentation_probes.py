@@ -28,7 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_denoiser import discriminator_scores  # noqa: E402
 from smlib.classifiers import resolve_classifiers  # noqa: E402
 from smlib.data import load_dataset  # noqa: E402
-from smlib.evaluate import evaluate_model, evaluate_transfer, jsonable  # noqa: E402
+from smlib.evaluate import evaluate_model, evaluate_transfer, fid, jsonable  # noqa: E402
+from smlib.features import mirror_features  # noqa: E402
+from smlib.metrics import accuracy  # noqa: E402
 from smlib.files import atomic_write_json  # noqa: E402
 from smlib.runs import load_run  # noqa: E402
 
@@ -65,9 +67,23 @@ def probe(run_dir: Path, data, classifiers, per_window: int, t0: float) -> dict:
     }
 
 
+def mirrored_real(data, classifiers) -> dict:
+    """How the judges see the mirror images of REAL validation windows: content and style
+    accuracy of the real windows and of their mirror images, and the content FID between them."""
+    windows = data.validation.unpadded()
+    result = {"n": len(windows)}
+    for name, raw in (("real", windows.windows), ("mirrored", mirror_features(windows.windows))):
+        content, style = classifiers.predict(raw)
+        result[f"{name}_content_accuracy"] = accuracy(content, windows.contents)
+        result[f"{name}_style_accuracy"] = accuracy(style, windows.styles)
+    result["fid_real_vs_mirrored"] = fid(classifiers.features(windows.windows)[0],
+                                         classifiers.features(mirror_features(windows.windows))[0])
+    return result
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--runs", nargs="+", required=True, metavar="NAME=RUN_DIR")
+    parser.add_argument("--runs", nargs="*", default=[], metavar="NAME=RUN_DIR")
     parser.add_argument("--classifiers", default=None, help="classifiers.pt for the validation protocol "
                                                             "(trained and written if absent)")
     parser.add_argument("--per-window", type=int, default=4, help="generated windows per validation window")
@@ -80,6 +96,8 @@ def main() -> None:
     result = {"what": "the cpu preset with and without the augmentation levers, 7500 steps, seed 0, trained on "
                       "the 32 validation-protocol clips and scored on the 8 validation clips "
                       "(benchmarks/augmentation_probes.py)", "runs": previous.get("runs", {})}
+    result["mirrored_real_windows"] = mirrored_real(data, classifiers)
+    print("mirrored real validation windows:", result["mirrored_real_windows"])
     for item in args.runs:
         name, _, path = item.partition("=")
         result["runs"][name] = probe(Path(path), data, classifiers, args.per_window, args.t0)

@@ -112,6 +112,7 @@ def main() -> None:
                         help="also time each preset with these config overrides (repeatable), alternating")
     parser.add_argument("--rounds", type=int, default=1, help="times each preset (and its --compare) runs")
     parser.add_argument("--set", action="append", default=[], help=argparse.SUPPRESS)
+    parser.add_argument("--out", help="also write the rows (and the machine's matmul peak) to this JSON file")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -151,6 +152,11 @@ def main() -> None:
                  f"{r['gflop_per_step']:.1f}", f"{achieved:.1f}", f"{100 * achieved / peak:.0f}%",
                  f"{r.get('peak_cuda_mb', r['peak_rss_mb']):.0f}")
         print(" | ".join(f"{c:>11}" for c in cells))
+    if args.out:
+        from smlib.files import atomic_write_json
+
+        atomic_write_json(args.out, {"command": " ".join(["python", "benchmarks/bench_training.py", *sys.argv[1:]]),
+                                     "matmul_gflops": peak, "threads": rows[0]["threads"], "runs": rows})
     print("target: the cpu preset >= 400 clips/s on 2 cores; the reference-scale network does "
           "~14-26 clips/s there.")
 
