@@ -91,10 +91,12 @@ class TrainConfig:
         if name == "cpu":
             # docs/decisions.md: EDM preconditioning on the filter skip (D6, D7), local root steps
             # (D13), the physical terms against the clip at weight 30 (D9), the foot-skate term at
-            # 30 (D10); 7500 steps of batch 64.
+            # 30 (D10); windows at every start frame and R1 at gamma 10 on D (D18); 7500 steps of
+            # batch 64.
             model = ModelConfig.preset("cpu", prediction="x0", preconditioning="edm", root_frame="local")
             weights = LossWeights(physical_target="data", velocity=30.0, acceleration=30.0, foot_skate=30.0)
-            cfg = cls(model=model, losses=weights, batch_size=64, max_steps=7_500, checkpoint_every=500)
+            cfg = cls(model=model, losses=weights, batch_size=64, max_steps=7_500, checkpoint_every=500,
+                      random_crops=True, r1_gamma=10.0)
         else:
             cfg = cls(model=ModelConfig.preset("gpu"), batch_size=128, max_steps=200_000, checkpoint_every=5000)
         return apply_variant(cfg, baseline) if baseline is not None else cfg

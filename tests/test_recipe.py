@@ -60,8 +60,10 @@ def test_switches_and_baselines_choose_the_terms():
 
 
 def test_augmentation_levers_default_off_and_old_configs_still_resume():
-    cfg = T.TrainConfig.preset("cpu")
-    assert (cfg.random_crops, cfg.mirror, cfg.r1_gamma) == (False, False, 0.0)
+    assert (T.TrainConfig().random_crops, T.TrainConfig().mirror, T.TrainConfig().r1_gamma) == (False, False, 0.0)
+    cpu = T.TrainConfig.preset("cpu")
+    assert (cpu.random_crops, cpu.mirror, cpu.r1_gamma) == (True, False, 10.0)  # decision D18
+    cfg = T.TrainConfig.preset("gpu")
     saved = cfg.to_dict()
     for key in ("random_crops", "mirror", "r1_gamma"):
         del saved[key]  # a config written before the levers existed

@@ -49,12 +49,14 @@ def test_load_run_round_trip_and_data_check(xia, small, tmp_path):
 
 
 def test_the_pretrained_cpu_model_is_the_cpu_preset(monkeypatch):
-    """smlib/pretrained/cpu was made by `smlib train --preset cpu`: its config is the preset's, its
-    checkpoint loads, and its normaliser has the root-velocity unit its head needs."""
+    """smlib/pretrained/cpu was made by `smlib train --preset cpu`: its config is the preset's (the
+    device it ran on aside), its checkpoint loads, and its normaliser has the root-velocity unit its
+    head needs."""
     monkeypatch.delenv("SMLIB_FAST", raising=False)
     folder = T.pretrained_dir()
     saved = json.loads((folder / "config.json").read_text())
-    assert saved == T.TrainConfig.preset("cpu").to_dict()
+    assert T.config_differences(saved, T.TrainConfig.preset("cpu").to_dict(), ignore=("device",)) == []
+    assert saved["device"] in ("auto", "cpu")
     run = T.load_run(folder / "checkpoint.pt")
     assert run.step == saved["max_steps"] and run.normalizer.root_velocity_std is not None
     assert run.config.to_dict() == saved
