@@ -1,4 +1,5 @@
-"""`python -m course`: student copies, nbgrader metadata and the convention checks of the notebooks."""
+"""`python -m course`: the student release, the nbgrader course folder, student copies, nbgrader metadata,
+the points and the convention checks of the notebooks."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ from smlib.errors import SmlibError
 
 from course.notebooks import (_notebooks, _read, convention_problems, mark, output_texts, points_table, results_text,
                               run_time_problems, unbacked_numbers, write_run_times, write_student_copies)
+from course.release import write_nbgrader_course, write_release
+from course.syllabus import syllabus_table
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -18,7 +21,12 @@ def main(argv: list[str] | None = None) -> int:
     student = sub.add_parser("student", help="write student copies with solutions and answers removed")
     student.add_argument("src", type=Path, help="a notebook or a folder of notebooks")
     student.add_argument("out", type=Path, help="folder for the student copies")
-    for name, text in (("check", "list notebooks that break the course convention"),
+    release = sub.add_parser("release", help="write the student release (a checkout without answers) into a new folder")
+    release.add_argument("out", type=Path, help="new or empty folder")
+    nbgrader = sub.add_parser("nbgrader", help="write an nbgrader course folder (source/, nbgrader_config.py)")
+    nbgrader.add_argument("course_dir", type=Path, help="new or empty folder")
+    for name, text in (("syllabus", "print the syllabus's points table (docs/syllabus.md holds it)"),
+                       ("check", "list notebooks that break the course convention"),
                        ("numbers", "list numbers in the text that no output or results file backs"),
                        ("mark", "write nbgrader metadata into the notebooks"),
                        ("points", "print the exercises and points of each notebook")):
@@ -29,6 +37,18 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "runtimes":
         return _runtimes(args.src, args.write)
+    repo = Path(__file__).resolve().parent.parent
+    if args.command == "release":
+        written = write_release(repo, args.out)
+        print(f"{args.out}: {len(written)} student notebooks, the library and course/checks.py")
+        return 0
+    if args.command == "nbgrader":
+        written = write_nbgrader_course(repo, args.course_dir)
+        print(f"{args.course_dir}: {len(written)} assignments in source/, nbgrader_config.py")
+        return 0
+    if args.command == "syllabus":
+        print(syllabus_table(args.src))
+        return 0
     if args.command == "student":
         for path in write_student_copies(args.src, args.out):
             print(path)

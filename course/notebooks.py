@@ -482,3 +482,39 @@ def write_run_times(src: Path) -> list[Path]:
         if updated != notebook:
             written.append(_write(path, updated))
     return written
+
+
+#: Shorter lines of a solution (``else:``, ``return x``) are everyday code, not an answer.
+SECRET_LINE_CHARS = 12
+
+
+def _block_lines(source: str, begin: str, end: str) -> list[str]:
+    inside, lines = False, []
+    for line in source.splitlines():
+        marker = line.strip()
+        if marker in (begin, end):
+            inside = marker == begin
+        elif inside:
+            lines.append(marker)
+    return lines
+
+
+def secrets(src: Path, published: list[Path] = ()) -> tuple[set[str], list[str]]:
+    """The teachers' side of the notebooks in ``src``: the stripped lines of every solution block,
+    hidden test and teachers' answer that no other cell of the notebooks and no file of
+    ``published`` (the library's code, the documents) holds, comments and lines under
+    ``SECRET_LINE_CHARS`` left out; and the answer cells' texts."""
+    secret, answers = set(), []
+    public = {line.strip() for path in published for line in path.read_text(encoding="utf-8").splitlines()}
+    for path in _notebooks(src):
+        for cell in _read(path)["cells"]:
+            source, tags = _source(cell), _tags(cell)
+            hidden = _block_lines(source, BEGIN, END) + _block_lines(source, BEGIN_HIDDEN, END_HIDDEN)
+            if "answer" in tags:
+                answers.append(source.strip())
+                hidden = [line.strip() for line in source.splitlines()]
+            secret.update(hidden)
+            rest = "" if "answer" in tags else strip_hidden_tests(strip_solution(source) if "solution" in tags else source)
+            public.update(line.strip() for line in rest.splitlines())
+    secret = {line for line in secret - public if len(line) >= SECRET_LINE_CHARS and not line.startswith("#")}
+    return secret, answers

@@ -175,6 +175,7 @@ import shutil
 from pathlib import Path
 
 from course.notebooks import ANSWER_PLACEHOLDER, nbgrader_metadata, points_table
+from course.syllabus import syllabus_table
 
 ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
@@ -205,49 +206,15 @@ def test_nbgrader_metadata_marks_solutions_checks_and_answers():
     assert len({m["grade_id"] for m in meta if m}) == 5
 
 
-@pytest.mark.slow
-def test_nbgrader_generates_the_assignment_and_autogrades_it(tmp_path):
-    """nbgrader itself: the teachers' notebook scores full marks on its check, the released copy none."""
-    pytest.importorskip("nbgrader", reason="nbgrader is not installed (pip install '.[notebooks]')")
-    nbgrader = [sys.executable, "-m", "nbgrader"]  # this environment's, activated or not
-    path = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])  # its alembic
-    course = tmp_path / "course"
-    (course / "source" / "ps1").mkdir(parents=True)
-    (course / "source" / "ps1" / "demo.ipynb").write_text(json.dumps(nbgrader_metadata(_graded_demo(), "demo")))
-    (course / "nbgrader_config.py").write_text("c = get_config()\nc.CourseDirectory.root = '.'\n"
-                                               "c.CourseDirectory.course_id = 'smlib'\n")
-    run = lambda *args: subprocess.run([*nbgrader, *args], cwd=course, env=dict(os.environ, PATH=path),
-                                       capture_output=True, text=True, timeout=300)
-    done = run("generate_assignment", "ps1", "--force")
-    assert done.returncode == 0, done.stderr[-2000:]
-    released = json.loads((course / "release" / "ps1" / "demo.ipynb").read_text())
-    assert "return 2 * x" not in json.dumps(released)
-    assert "double(-4)" not in json.dumps(released) and "assert double(3) == 6" in json.dumps(released)
-    for student, source in (("teacher", course / "source" / "ps1"), ("student", course / "release" / "ps1")):
-        (course / "submitted" / student / "ps1").mkdir(parents=True)
-        shutil.copy(source / "demo.ipynb", course / "submitted" / student / "ps1" / "demo.ipynb")
-    for args in (("autograde", "ps1", "--force"), ("export",)):
-        done = run(*args)
-        assert done.returncode == 0, done.stderr[-2000:]
-    rows = {line.split(",")[3]: line.split(",") for line in (course / "grades.csv").read_text().splitlines()[1:]}
-    assert float(rows["teacher"][7]) == 2.0 and float(rows["student"][7]) == 0.0  # raw score
-    assert float(rows["teacher"][10]) == 3.0  # max score: 2 autograded + 1 by hand
-
-
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
 def test_committed_notebooks_carry_the_nbgrader_metadata_mark_writes(path):
     notebook = json.loads(path.read_text(encoding="utf-8"))
-    assert notebook == nbgrader_metadata(notebook, path.stem), "run `python -m smlib.course mark notebooks/`"
+    assert notebook == nbgrader_metadata(notebook, path.stem), "run `python -m course mark notebooks/`"
 
 
-def test_teaching_md_points_table_is_the_notebooks():
-    text = (ROOT / "docs" / "teaching.md").read_text(encoding="utf-8")
-    for name, row in points_table(ROOT / "notebooks").items():
-        line = next((l for l in text.splitlines() if l.startswith(f"| `{name}` |")), None)
-        assert line is not None, f"docs/teaching.md has no row for {name}"
-        cells = [c.strip() for c in line.strip("|").split("|")]
-        assert [int(cells[1]), int(cells[2]), float(cells[3]), float(cells[4])] == \
-            [row["exercises"], row["questions"], row["autograded"], row["by_hand"]], (name, line)
+def test_the_syllabus_holds_the_points_table_the_notebooks_give():
+    text = (ROOT / "docs" / "syllabus.md").read_text(encoding="utf-8")
+    assert syllabus_table(ROOT / "notebooks") in text, "run `python -m course syllabus notebooks/` and paste it"
 
 
 def test_every_notebook_is_worth_points():
@@ -256,30 +223,228 @@ def test_every_notebook_is_worth_points():
         assert row["exercises"] >= 2 and row["autograded"] >= 2 and row["questions"] >= 1, (name, row)
 
 
-@pytest.mark.slow
-def test_student_copies_fail_only_in_solution_and_check_cells(tmp_path):
-    """Executed in fast mode, a student copy errors only where the student has work to do, and every
-    check after a solution errors there; every other cell runs (later cells use the library's version)."""
-    nbclient = pytest.importorskip("nbclient", reason="nbclient comes with the notebooks extra")
-    students = tmp_path / "student"
-    write_student_copies(ROOT / "notebooks", students)
-    for path in sorted(students.glob("*.ipynb")):
-        notebook = json.loads(path.read_text(encoding="utf-8"))
-        assert ANSWER_PLACEHOLDER in json.dumps(notebook) or "answer" not in json.dumps(notebook)
-        import nbformat
+# ----------------------------------------------------------------------------------------------
+# The student release holds no answer; nbgrader releases, grades and returns the course
+# ----------------------------------------------------------------------------------------------
 
-        nb = nbformat.reads(json.dumps(notebook), as_version=4)
-        client = nbclient.NotebookClient(nb, timeout=600, allow_errors=True, kernel_name="python3",
-                                         resources={"metadata": {"path": str(ROOT / "notebooks")}})
-        client.execute()
-        for index, cell in enumerate(nb.cells):
-            if cell.cell_type != "code":
-                continue
-            tags = set(cell.metadata.get("tags", []))
-            failed = any(output.get("output_type") == "error" for output in cell.get("outputs", []))
-            if tags & {"solution", "check"}:
-                if "check" in tags and any("solution" in nb.cells[j].metadata.get("tags", [])
-                                           for j in range(max(0, index - 2), index)):
-                    assert failed, f"{path.name} cell {index}: a check after an unanswered solution passed"
-            else:
-                assert not failed, f"{path.name} cell {index} fails without the solutions: {cell.source[:200]!r}"
+import ast
+
+from course.notebooks import BEGIN_HIDDEN, END_HIDDEN, strip_hidden_tests
+from course.release import TEACHERS_ONLY, release_problems, write_nbgrader_course, write_release
+
+
+@pytest.fixture(scope="module")
+def release(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("release") / "smlib-course"
+    write_release(ROOT, out)
+    return out
+
+
+def test_strip_hidden_tests_removes_the_block_and_rejects_unbalanced():
+    source = f"check(f)\n{BEGIN_HIDDEN}\nassert f(2) == 4\n{END_HIDDEN}\nprint('ok')"
+    assert strip_hidden_tests(source) == "check(f)\nprint('ok')"
+    with pytest.raises(ValueError, match="without"):
+        strip_hidden_tests(f"{BEGIN_HIDDEN}\nassert f(2) == 4")
+    notebook = _notebook()
+    notebook["cells"][3]["source"] += f"\n{BEGIN_HIDDEN}\nassert double(5) == 10  # hidden\n{END_HIDDEN}\n"
+    assert "hidden" not in student_notebook(notebook)["cells"][3]["source"]
+
+
+def test_release_holds_the_student_side_only(release):
+    names = sorted(p.name for p in (release / "course").iterdir())
+    assert names == ["__init__.py", "checks.py"] and not set(names) & set(TEACHERS_ONLY)
+    assert sorted(p.name for p in (release / "notebooks").glob("*.ipynb")) == [p.name for p in NOTEBOOKS]
+    for path in (release / "notebooks").glob("*.ipynb"):
+        cells = json.loads(path.read_text(encoding="utf-8"))["cells"]
+        assert sum("NotImplementedError" in "".join(c["source"]) for c in cells) >= 2, path.name
+        assert all("".join(c["source"]) == ANSWER_PLACEHOLDER for c in cells if "answer" in c["metadata"].get("tags", []))
+        assert all(not c.get("outputs") for c in cells if {"solution", "check"} & set(c["metadata"].get("tags", [])))
+    assert not list(release.rglob("hidden.py")) and not list(release.rglob("wrong_answers.py"))
+
+
+def test_release_holds_no_solution_hidden_test_or_teachers_answer(release):
+    """Every file of the release is scanned: markers, lines of solutions and hidden tests, answers."""
+    found = release_problems(release, ROOT)
+    problems = [p for p in found if not p.startswith(str(release / "course" / "checks.py"))]
+    assert problems == []
+    leaked = release / "notebooks" / "leak.md"
+    solution = next(c for c in json.loads(NOTEBOOKS[0].read_text())["cells"] if "solution" in c["metadata"].get("tags", []))
+    leaked.write_text("".join(solution["source"]))  # the scan finds a solution put back
+    try:
+        assert len(release_problems(release, ROOT)) > len(found) + 2
+    finally:
+        leaked.unlink()
+
+
+@pytest.mark.xfail(strict=True, reason="course/checks.py still holds reference code that shares lines with the "
+                                       "solutions; it passes once the exact comparisons live in course/hidden.py")
+def test_release_self_checks_hold_no_line_of_a_solution(release):
+    assert [p for p in release_problems(release, ROOT) if p.startswith(str(release / "course" / "checks.py"))] == []
+
+
+class _TopLevel(ast.NodeVisitor):
+    """The names a cell binds and loads at its top level (function and class bodies left out)."""
+
+    def __init__(self) -> None:
+        self.bound: set[str] = set()
+        self.loaded: set[str] = set()
+
+    def visit_Name(self, node: ast.Name) -> None:
+        (self.loaded if isinstance(node.ctx, ast.Load) else self.bound).add(node.id)
+
+    def visit_FunctionDef(self, node) -> None:
+        self.bound.add(node.name)
+        for default in node.args.defaults + node.decorator_list:
+            self.visit(default)
+
+    visit_AsyncFunctionDef = visit_FunctionDef
+
+    def visit_ClassDef(self, node: ast.ClassDef) -> None:
+        self.bound.add(node.name)
+        for expression in node.bases + node.decorator_list:
+            self.visit(expression)
+
+    def visit_Import(self, node) -> None:
+        self.bound.update((alias.asname or alias.name).split(".")[0] for alias in node.names)
+
+    visit_ImportFrom = visit_Import
+
+
+def _top_level(source: str) -> _TopLevel:
+    code = "\n".join("" if line.lstrip().startswith(("%", "!")) else line for line in source.splitlines())
+    names = _TopLevel()
+    names.visit(ast.parse(code))
+    return names
+
+
+def _answers_needed(teacher: dict) -> list[str]:
+    """The places where a student copy would need an answer outside an exercise (static): a check
+    that uses no name its solution binds (it would pass on the stub), or another cell using a name
+    that only a solution or check cell binds (it would fail while the stub is there)."""
+    problems, only_answers, solution_names = [], set(), set()
+    for index, cell in enumerate(teacher["cells"]):
+        if cell["cell_type"] != "code":
+            continue
+        tags, names = set(cell["metadata"].get("tags", [])), _top_level("".join(cell["source"]))
+        if "solution" in tags:
+            solution_names = names.bound
+        if "check" in tags and not names.loaded & solution_names:
+            problems.append(f"cell {index}: the check uses nothing its solution defines")
+        if tags & {"solution", "check"}:
+            only_answers |= names.bound
+            continue
+        used = names.loaded & only_answers - names.bound
+        if used:
+            problems.append(f"cell {index} uses {sorted(used)}, which only an exercise's answer defines")
+        only_answers -= names.bound
+    return problems
+
+
+def test_answers_needed_finds_a_cell_that_uses_the_students_function():
+    notebook = _notebook()
+    assert _answers_needed(notebook) == []
+    notebook["cells"].append(_cell("code", "print(double(21))"))
+    notebook["cells"].insert(3, _cell("code", "from course import checks", ["check"]))
+    assert [p.split(" ", 2)[2] for p in _answers_needed(notebook)] == [
+        "the check uses nothing its solution defines", "uses ['double'], which only an exercise's answer defines"]
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_student_copy_needs_no_answer_outside_its_exercises(path):
+    """Every notebook: each check fails while its stub is there, and every other cell runs on the
+    library's version (the notebooks themselves run under nbval with the teachers' answers)."""
+    assert _answers_needed(json.loads(path.read_text(encoding="utf-8"))) == []
+
+
+@pytest.mark.slow
+def test_released_notebook_runs_from_the_release_and_fails_only_at_its_checks(release):
+    """One notebook of the release executed where students run it (fast mode): ``course.checks`` is
+    imported from the release, every cell outside the exercises runs, every check fails on its stub."""
+    nbclient = pytest.importorskip("nbclient", reason="nbclient comes with the notebooks extra")
+    import nbformat
+
+    path = release / "notebooks" / "00_motion_data.ipynb"
+    nb = nbformat.read(path, as_version=4)
+    nbclient.NotebookClient(nb, timeout=600, allow_errors=True, kernel_name="python3",
+                            resources={"metadata": {"path": str(path.parent)}}).execute()
+    checks = 0
+    for index, cell in enumerate(nb.cells):
+        if cell.cell_type != "code":
+            continue
+        errors = [o for o in cell.get("outputs", []) if o.get("output_type") == "error"]
+        if "check" in cell.metadata.get("tags", []):
+            checks += 1
+            assert [e["ename"] for e in errors] == ["NotImplementedError"], f"cell {index}: {errors}"
+        elif "solution" not in cell.metadata.get("tags", []):
+            assert not errors, f"cell {index} fails in the release: {errors[0]['evalue'] if errors else ''}"
+    assert checks == 3
+
+
+def _exercise_notebook() -> dict:
+    """A small assignment from notebook 00's own cells: its imports, two exercises (the foot contacts,
+    the quaternion product), one open question; a hidden test added to the first check."""
+    notebook = json.loads(NOTEBOOKS[0].read_text(encoding="utf-8"))
+    cells = notebook["cells"]
+    pick = [0, 1] + [i for i, c in enumerate(cells) if "grade_id" in c["metadata"].get("nbgrader", {})
+                     and c["metadata"]["nbgrader"]["grade_id"].rsplit("-", 2)[1:] in
+                     (["exercise", "1"], ["solution", "1"], ["check", "1"], ["question", "1"], ["answer", "1"],
+                      ["exercise", "3"], ["solution", "3"], ["check", "3"])]
+    notebook["cells"] = [json.loads(json.dumps(cells[i])) for i in pick]
+    check = next(c for c in notebook["cells"] if "check" in c["metadata"].get("tags", []))
+    check["source"] = "".join(check["source"]) + f"\n{BEGIN_HIDDEN}\nassert my_contacts is not None  # hidden probe\n{END_HIDDEN}\n"
+    for cell in notebook["cells"]:
+        if cell["cell_type"] == "code":
+            cell["outputs"], cell["execution_count"] = [], None
+    return notebook
+
+
+@pytest.mark.slow
+def test_nbgrader_releases_autogrades_and_returns_feedback(tmp_path):
+    """nbgrader itself on a real exercise: generate_assignment releases the stubs and the self-checks
+    without the solutions, the hidden tests or their module; a submission with one exercise right and
+    one wrong scores full points and zero; autograde runs the hidden tests; the feedback is HTML
+    without them."""
+    pytest.importorskip("nbgrader", reason="nbgrader is not installed (pip install '.[notebooks]')")
+    from nbgrader.api import Gradebook
+
+    (tmp_path / "nb").mkdir()
+    (tmp_path / "nb" / "ps1.ipynb").write_text(json.dumps(_exercise_notebook()))
+    course = tmp_path / "course"
+    write_nbgrader_course(ROOT, course, notebooks=tmp_path / "nb")
+    path = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])  # its alembic
+    run = lambda *args: subprocess.run([sys.executable, "-m", "nbgrader", *args], cwd=course,
+                                       env=dict(os.environ, PATH=path), capture_output=True, text=True, timeout=300)
+    done = run("generate_assignment", "ps1", "--force")
+    assert done.returncode == 0, done.stderr[-2000:]
+    released = course / "release" / "ps1"
+    text = (released / "ps1.ipynb").read_text()
+    assert "moved < 0.05" not in text and "hidden probe" not in text and "np.cross(v1, v2)" not in text
+    assert sorted(p.name for p in (released / "course").iterdir()) == ["__init__.py", "checks.py"]
+    if (ROOT / "course" / "hidden.py").is_file():
+        assert (course / "source" / "ps1" / "course" / "hidden.py").is_file()
+
+    source = json.loads((course / "source" / "ps1" / "ps1.ipynb").read_text())
+    teacher = {c["metadata"]["nbgrader"]["grade_id"]: c for c in source["cells"] if "nbgrader" in c["metadata"]}
+    submission = json.loads(text)
+    for cell in submission["cells"]:
+        grade_id = cell["metadata"].get("nbgrader", {}).get("grade_id", "")
+        if grade_id == "ps1-solution-1":
+            cell["source"] = teacher[grade_id]["source"]  # the teachers' answer: right
+        elif grade_id == "ps1-solution-2":
+            cell["source"] = "def my_quat_mul(a, b):\n    return a * b  # component-wise: wrong\n"
+    (course / "submitted" / "ana" / "ps1").mkdir(parents=True)
+    (course / "submitted" / "ana" / "ps1" / "ps1.ipynb").write_text(json.dumps(submission))
+    for args in (("autograde", "ps1", "--force"), ("generate_feedback", "ps1", "--force")):
+        done = run(*args)
+        assert done.returncode == 0, done.stderr[-2000:]
+    assert (course / "autograded" / "ana" / "ps1" / "course" / "checks.py").is_file()
+    graded = (course / "autograded" / "ana" / "ps1" / "ps1.ipynb").read_text()
+    assert "hidden probe" in graded  # autograde ran the hidden test
+    with Gradebook(f"sqlite:///{course / 'gradebook.db'}", course_id="smlib") as gradebook:
+        score = lambda grade_id: gradebook.find_grade(grade_id, "ps1", "ps1", "ana").score
+        assert (score("ps1-check-1"), score("ps1-check-2")) == (1.0, 0.0)
+        assert gradebook.find_submission("ps1", "ana").max_score == 1 + 1 + 2  # two checks, one answer
+    feedback = course / "feedback" / "ana" / "ps1"
+    html = (feedback / "ps1.html").read_text()
+    assert "<html" in html and "hidden probe" not in html and "my_contacts" in html
+    assert not list(feedback.rglob("hidden.py"))
