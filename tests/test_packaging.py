@@ -1,4 +1,5 @@
-"""pyproject.toml and environment.yml must describe the same dependencies."""
+"""pyproject.toml and environment.yml describe the same dependencies; the wheel installs, samples and
+holds the library only (no course code, no check, no answer)."""
 
 import re
 import sys
@@ -96,6 +97,33 @@ def _paths_it_lacks(python: Path) -> list[str]:
             and Path(p).resolve() not in (ROOT, ROOT / "tests")]
 
 
+def _course_in_wheel(wheel: Path) -> list[str]:
+    """What of the course a wheel holds (empty list = none): a ``course`` package or any of its
+    files by name, a solution or hidden-test marker, a teachers' answer, or a library file that is
+    not the checkout's own."""
+    import zipfile
+
+    sys.path.insert(0, str(ROOT))
+    from course.notebooks import secrets
+
+    _, answers = secrets(ROOT / "notebooks")
+    problems = []
+    with zipfile.ZipFile(wheel) as archive:
+        for name in archive.namelist():
+            if name.endswith("/") or ".dist-info/" in name:
+                continue
+            data = archive.read(name)
+            if name.split("/")[0] != "smlib" or Path(name).name in ("checks.py", "hidden.py", "wrong_answers.py"):
+                problems.append(f"{name}: not a file of the library")
+            elif not (ROOT / name).is_file() or (ROOT / name).read_bytes() != data:
+                problems.append(f"{name}: not the checkout's {name}")
+            text = data.decode("utf-8", errors="replace")
+            problems += [f"{name}: holds {marker!r}" for marker in ("### BEGIN SOLUTION", "### BEGIN HIDDEN TESTS")
+                         if marker in {line.strip() for line in text.splitlines()}]
+            problems += [f"{name}: holds a teachers' answer" for answer in answers if answer in text]
+    return problems
+
+
 def test_a_built_wheel_installs_and_samples_from_an_empty_folder(tmp_path):
     """The wheel carries the pretrained model: `smlib sample` works with no checkout and no network.
 
@@ -113,6 +141,7 @@ def test_a_built_wheel_installs_and_samples_from_an_empty_folder(tmp_path):
                             "--no-index", "-w", str(wheels), "-q"], capture_output=True, text=True, timeout=300)
     assert build.returncode == 0, build.stderr[-2000:]
     (wheel,) = wheels.glob("smlib-*.whl")
+    assert _course_in_wheel(wheel) == []  # no course code, no check, no answer
     env_dir = tmp_path / "venv"
     venv.EnvBuilder(system_site_packages=False, with_pip=False).create(env_dir)
     python = env_dir / "bin" / "python"
@@ -140,3 +169,14 @@ def test_a_built_wheel_installs_and_samples_from_an_empty_folder(tmp_path):
                             text=True, timeout=300)
     assert sample.returncode == 0, sample.stderr[-2000:]
     assert sorted(p.name for p in (empty / "out").glob("*.bvh")) == ["proud_walk_00.bvh", "proud_walk_01.bvh"]
+
+
+def test_course_in_wheel_finds_a_course_file_and_a_changed_library_file(tmp_path):
+    import zipfile
+
+    wheel = tmp_path / "smlib-0-py3-none-any.whl"
+    with zipfile.ZipFile(wheel, "w") as archive:
+        archive.writestr("smlib/errors.py", (ROOT / "smlib" / "errors.py").read_text())
+        archive.writestr("course/checks.py", (ROOT / "course" / "checks.py").read_text())
+        archive.writestr("smlib/config.py", "x = 1\n    ### BEGIN SOLUTION\n")
+    assert [p.split(":")[0] for p in _course_in_wheel(wheel)] == ["course/checks.py", "smlib/config.py", "smlib/config.py"]
