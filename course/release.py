@@ -56,7 +56,6 @@ NBGRADER_CONFIG = '''"""nbgrader configuration of the smlib course (written by `
 c = get_config()  # noqa: F821 (nbgrader provides it)
 c.CourseDirectory.root = "."
 c.CourseDirectory.course_id = "smlib"
-c.CourseDirectory.db_assignments = {assignments!r}
 # The hidden tests' module stays out of every released and returned folder ...
 c.CourseDirectory.ignore = {ignore_all!r}
 # ... except the folder that autograde builds and grades in, which needs it.
@@ -113,10 +112,9 @@ def write_release(repo: Path, out: Path) -> list[Path]:
     return written
 
 
-def nbgrader_config(assignments: list[str]) -> str:
-    """The ``nbgrader_config.py`` of a course folder with these assignment names."""
-    return NBGRADER_CONFIG.format(assignments=[{"name": name} for name in assignments],
-                                  ignore_all=NBGRADER_IGNORE + [HIDDEN_MODULE], ignore_autograde=NBGRADER_IGNORE)
+def nbgrader_config() -> str:
+    """The ``nbgrader_config.py`` of the course folder."""
+    return NBGRADER_CONFIG.format(ignore_all=NBGRADER_IGNORE + [HIDDEN_MODULE], ignore_autograde=NBGRADER_IGNORE)
 
 
 def write_nbgrader_course(repo: Path, course_dir: Path, notebooks: Path | None = None) -> list[Path]:
@@ -131,7 +129,7 @@ def write_nbgrader_course(repo: Path, course_dir: Path, notebooks: Path | None =
         folder = course_dir / "source" / path.stem
         _copy_course(repo, folder / "course", tuple(names))
         written.append(_write(folder / path.name, nbgrader_metadata(_read(path), path.stem)))
-    atomic_write_text(course_dir / "nbgrader_config.py", nbgrader_config([p.parent.name for p in written]))
+    atomic_write_text(course_dir / "nbgrader_config.py", nbgrader_config())
     return written
 
 

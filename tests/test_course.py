@@ -262,6 +262,14 @@ def test_release_holds_the_student_side_only(release):
     assert not list(release.rglob("hidden.py")) and not list(release.rglob("wrong_answers.py"))
 
 
+def test_release_and_nbgrader_folders_must_be_new_or_empty(tmp_path):
+    (tmp_path / "old.txt").write_text("kept")
+    for write in (write_release, write_nbgrader_course):
+        with pytest.raises(ValueError, match="not empty"):
+            write(ROOT, tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.txt"]
+
+
 def test_release_holds_no_solution_hidden_test_or_teachers_answer(release):
     """Every file of the release is scanned: markers, lines of solutions and hidden tests, answers."""
     found = release_problems(release, ROOT)
