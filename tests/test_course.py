@@ -273,21 +273,14 @@ def test_release_and_nbgrader_folders_must_be_new_or_empty(tmp_path):
 def test_release_holds_no_solution_hidden_test_or_teachers_answer(release):
     """Every file of the release is scanned: markers, lines of solutions and hidden tests, answers."""
     found = release_problems(release, ROOT)
-    problems = [p for p in found if not p.startswith(str(release / "course" / "checks.py"))]
-    assert problems == []
+    assert found == []
     leaked = release / "notebooks" / "leak.md"
     solution = next(c for c in json.loads(NOTEBOOKS[0].read_text())["cells"] if "solution" in c["metadata"].get("tags", []))
     leaked.write_text("".join(solution["source"]))  # the scan finds a solution put back
     try:
-        assert len(release_problems(release, ROOT)) > len(found) + 2
+        assert len(release_problems(release, ROOT)) > 2
     finally:
         leaked.unlink()
-
-
-@pytest.mark.xfail(strict=True, reason="course/checks.py still holds reference code that shares lines with the "
-                                       "solutions; it passes once the exact comparisons live in course/hidden.py")
-def test_release_self_checks_hold_no_line_of_a_solution(release):
-    assert [p for p in release_problems(release, ROOT) if p.startswith(str(release / "course" / "checks.py"))] == []
 
 
 class _TopLevel(ast.NodeVisitor):
