@@ -53,13 +53,15 @@ pip install torch==2.13.0 && pip install -e ".[notebooks]" && jupyter lab notebo
 """
 
 NBGRADER_CONFIG = '''"""nbgrader configuration of the smlib course (written by `python -m course nbgrader`)."""
+import sys
+
 c = get_config()  # noqa: F821 (nbgrader provides it)
 c.CourseDirectory.root = "."
 c.CourseDirectory.course_id = "smlib"
-# The hidden tests' module stays out of every released and returned folder ...
-c.CourseDirectory.ignore = {ignore_all!r}
-# ... except the folder that autograde builds and grades in, which needs it.
-c.AutogradeApp.CourseDirectory.ignore = {ignore_autograde!r}
+# The hidden tests' module stays out of every released and returned folder; only the folder that
+# `nbgrader autograde` (the command line) builds and grades in gets it.
+autograding = sys.argv[1:2] == ["autograde"]
+c.CourseDirectory.ignore = {ignore_autograde!r} + ([] if autograding else ["{hidden}"])
 # The feedback shows the visible checks, not the hidden tests.
 c.GenerateFeedback.preprocessors = ["nbgrader.preprocessors.GetGrades", "nbgrader.preprocessors.ClearHiddenTests",
                                     "nbconvert.preprocessors.CSSHTMLHeaderPreprocessor"]
@@ -114,7 +116,7 @@ def write_release(repo: Path, out: Path) -> list[Path]:
 
 def nbgrader_config() -> str:
     """The ``nbgrader_config.py`` of the course folder."""
-    return NBGRADER_CONFIG.format(ignore_all=NBGRADER_IGNORE + [HIDDEN_MODULE], ignore_autograde=NBGRADER_IGNORE)
+    return NBGRADER_CONFIG.format(ignore_autograde=NBGRADER_IGNORE, hidden=HIDDEN_MODULE)
 
 
 def write_nbgrader_course(repo: Path, course_dir: Path, notebooks: Path | None = None) -> list[Path]:
@@ -123,11 +125,11 @@ def write_nbgrader_course(repo: Path, course_dir: Path, notebooks: Path | None =
     beside it, and ``nbgrader_config.py``. Returns the source notebooks written."""
     repo, course_dir = Path(repo), Path(course_dir)
     _empty_folder(course_dir)
-    names = list(STUDENT_COURSE_FILES) + ([HIDDEN_MODULE] if (repo / "course" / HIDDEN_MODULE).is_file() else [])
+    names = (*STUDENT_COURSE_FILES, HIDDEN_MODULE)
     written = []
     for path in _notebooks(Path(notebooks) if notebooks is not None else repo / "notebooks"):
         folder = course_dir / "source" / path.stem
-        _copy_course(repo, folder / "course", tuple(names))
+        _copy_course(repo, folder / "course", names)
         written.append(_write(folder / path.name, nbgrader_metadata(_read(path), path.stem)))
     atomic_write_text(course_dir / "nbgrader_config.py", nbgrader_config())
     return written

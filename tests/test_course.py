@@ -421,8 +421,7 @@ def test_nbgrader_releases_autogrades_and_returns_feedback(tmp_path):
     text = (released / "ps1.ipynb").read_text()
     assert "moved < 0.05" not in text and "hidden probe" not in text and "np.cross(v1, v2)" not in text
     assert sorted(p.name for p in (released / "course").iterdir()) == ["__init__.py", "checks.py"]
-    if (ROOT / "course" / "hidden.py").is_file():
-        assert (course / "source" / "ps1" / "course" / "hidden.py").is_file()
+    assert (course / "source" / "ps1" / "course" / "hidden.py").is_file()
 
     source = json.loads((course / "source" / "ps1" / "ps1.ipynb").read_text())
     teacher = {c["metadata"]["nbgrader"]["grade_id"]: c for c in source["cells"] if "nbgrader" in c["metadata"]}
@@ -439,6 +438,7 @@ def test_nbgrader_releases_autogrades_and_returns_feedback(tmp_path):
         done = run(*args)
         assert done.returncode == 0, done.stderr[-2000:]
     assert (course / "autograded" / "ana" / "ps1" / "course" / "checks.py").is_file()
+    assert (course / "autograded" / "ana" / "ps1" / "course" / "hidden.py").is_file()  # the hidden tests run
     graded = (course / "autograded" / "ana" / "ps1" / "ps1.ipynb").read_text()
     assert "hidden probe" in graded  # autograde ran the hidden test
     with Gradebook(f"sqlite:///{course / 'gradebook.db'}", course_id="smlib") as gradebook:
