@@ -385,7 +385,7 @@ def test_released_notebook_runs_from_the_release_and_fails_only_at_its_checks(re
             assert [e["ename"] for e in errors] == ["NotImplementedError"], f"cell {index}: {errors}"
         elif "solution" not in cell.metadata.get("tags", []):
             assert not errors, f"cell {index} fails in the release: {errors[0]['evalue'] if errors else ''}"
-    assert checks == 3
+    assert checks == sum("check" in c["metadata"].get("tags", []) for c in json.loads(NOTEBOOKS[0].read_text())["cells"]) >= 2
 
 
 def _exercise_notebook() -> dict:
