@@ -15,4 +15,4 @@ A flat package, one concept per module, in the order the course meets them:
   writes), ``cli``, ``course``.
 """
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
