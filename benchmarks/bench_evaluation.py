@@ -23,6 +23,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 from smlib import evaluate as E  # noqa: E402
+from smlib.classifiers import resolve_classifiers  # noqa: E402
 from smlib.data import load_dataset  # noqa: E402
 from smlib.diffusion import Diffusion  # noqa: E402
 from smlib.models import Denoiser, ModelConfig, count_parameters  # noqa: E402
@@ -63,7 +64,7 @@ def main() -> None:
         run, what = stand_in_run(data), "untrained cpu-preset denoiser (no checkpoint found; timing only)"
 
     start = time.perf_counter()
-    classifiers = E.resolve_classifiers(data, run_dir=Path(run.path).parent, say=lambda m: print(m))
+    classifiers = resolve_classifiers(data, run_dir=Path(run.path).parent, say=lambda m: print(m))
     classifier_s = time.perf_counter() - start
 
     results = [E.evaluate_model(run, data, classifiers, n_samples=args.n_samples, sampling_steps=args.steps, say=print)

@@ -27,14 +27,15 @@ try:
     import smlib  # noqa: F401
 except ImportError:  # run from a source checkout without installing
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from smlib import sampling  # noqa: E402
+from smlib import runs, sampling  # noqa: E402
 from smlib.bvh import read_bvh  # noqa: E402
 from smlib.normalize import Normalizer  # noqa: E402
 from smlib.windows import make_windows  # noqa: E402
 from smlib.diffusion import Diffusion  # noqa: E402
 from smlib.features import features_to_motion, motion_to_features  # noqa: E402
 from smlib.models import Denoiser, ModelConfig  # noqa: E402
-from smlib.postprocess import foot_skating, remove_foot_skating, smooth_features  # noqa: E402
+from smlib.postprocess import remove_foot_skating, smooth_features  # noqa: E402
+from smlib.metrics import foot_skating
 from smlib.recipe import TrainConfig  # noqa: E402
 from smlib.runs import Run, load_run  # noqa: E402
 from timing import best_of  # noqa: E402
@@ -113,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s)\n")
     remove_foot_skating(motion_to_features(read_bvh(paths[0])))  # warm up
     bench_cleanup(paths, args.repeats)
-    checkpoint = args.checkpoint or sampling.default_checkpoint()
+    checkpoint = args.checkpoint or runs.pretrained_checkpoint()
     if checkpoint.exists():
         bench_grid(load_run(checkpoint), f"trained ({checkpoint.parent.name})", args.steps, args.repeats)
     else:

@@ -68,7 +68,8 @@ def measure(preset: str, data_path: str | None, steps: int, warmup: int, overrid
     from smlib.data import load_dataset
     from smlib.diffusion import Diffusion
     from smlib.models import Denoiser, Discriminator, count_parameters
-    from smlib.train import TrainConfig, apply_overrides, train
+    from smlib.recipe import TrainConfig
+    from smlib.train import apply_overrides, train
 
     data = load_dataset(data_path, progress=False)
     cfg = apply_overrides(TrainConfig.preset(preset), list(overrides))

@@ -17,4 +17,6 @@ A flat package, one concept per module, in the order the course meets them:
 The course's checks and tools live beside the package, in ``course/``.
 """
 
+__all__ = ["__version__"]
+
 __version__ = "0.3.0"

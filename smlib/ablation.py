@@ -56,6 +56,12 @@ from smlib.recipe import TrainConfig, apply_variant, config_differences
 from smlib.runs import CHECKPOINT_NAME, load_checkpoint, load_run, read_history
 from smlib.train import train
 
+__all__ = [
+    "Variant", "VARIANTS", "REFERENCE", "Budget", "BUDGETS", "named_budget", "resolve_budget", "variant_config",
+    "ratio_interval", "shared_classifiers", "MOTION_METRICS", "RUN_COLUMNS", "SUMMARY_COLUMNS", "AblationResult",
+    "summarise", "write_csv", "read_csv", "run_ablation", "format_table", "compare_with_paper", "plot_ablation",
+]
+
 # ----------------------------------------------------------------------------- the variants
 
 

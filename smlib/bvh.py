@@ -32,6 +32,8 @@ from .files import atomic_write_text
 from .kinematics import forward_kinematics
 from .rotations import EULER_ORDERS, euler_to_quat, quat_to_euler
 
+__all__ = ["CHANNEL_NAMES", "Motion", "read_bvh", "write_bvh"]
+
 CHANNEL_NAMES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
 _CHANNEL_BY_LOWER = {name.lower(): name for name in CHANNEL_NAMES}
 _TOKEN = re.compile(r"[{}]|[^\s{}]+")

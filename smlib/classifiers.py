@@ -29,6 +29,11 @@ from smlib.metrics import accuracy
 from smlib.normalize import Normalizer
 from smlib.xia import CONTENTS, STYLES
 
+__all__ = [
+    "CLASSIFIERS_FORMAT", "CLASSIFIER_STEPS", "MotionClassifier", "classifier_steps", "classifier_input",
+    "Classifiers", "load_classifiers", "check_classifiers", "train_classifiers", "resolve_classifiers",
+]
+
 #: Version of ``classifiers.pt``; 3: loadable with ``weights_only=True``, trained on the
 #: training windows of the data's split (without the validation clips when it has them).
 CLASSIFIERS_FORMAT = 3

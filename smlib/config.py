@@ -10,6 +10,8 @@ import os
 from pathlib import Path
 from typing import Any, TypeVar
 
+__all__ = ["T", "DEFAULT_CACHE", "fast_mode", "budget", "data_dir", "repo_root", "package_dir", "dataclass_from_dict"]
+
 T = TypeVar("T")
 
 #: The public 56-file subset is downloaded here when ``SMLIB_DATA`` is not set.

@@ -12,8 +12,6 @@ Pipeline (reference pipeline sections 1-4; each step lives in its own module):
 
 ``prepare`` runs steps 1-4 once and stores the result in a ``.npz`` (``PreparedData``);
 ``load_dataset`` caches it by a hash of the input files.
-
-Names owned by the modules above are also importable from here.
 """
 
 from __future__ import annotations
@@ -36,18 +34,15 @@ from smlib import config
 from smlib.download import is_clip_file
 from smlib.errors import BVHError, DataError
 from smlib.files import atomic_write
-from smlib.layout import N_FEATURES, N_MOTION, N_ROTATION  # noqa: F401  (re-exported)
-from smlib.normalize import DEFAULT_STD_FLOOR, REFERENCE_STD_FLOOR, Normalizer  # noqa: F401
-from smlib.windows import (  # noqa: F401  (re-exported)
-    QUATERNION_SIGNS, STEP, WINDOW, WINDOW_FIELDS, WindowSet, continuous_quaternion_signs, count_windows,
-    make_windows, padded_windows, window_clips, window_slices,
+from smlib.layout import N_FEATURES, N_MOTION
+from smlib.normalize import DEFAULT_STD_FLOOR, Normalizer
+from smlib.windows import QUATERNION_SIGNS, WINDOW_FIELDS, WindowSet, window_clips
+from smlib.xia import (
+    CONTENTS, HOW_TO_GET_DATA, LABELS_FILE, SPLIT_RULES, canonical_names, choose_split_rule, ensure_xia,
+    holdout_split, list_clips, parse_clip_name, read_labels, validation_split,
 )
-from smlib.xia import (  # noqa: F401  (re-exported)
-    CONTENT_FULL_NAMES, CONTENT_OF_INDEX, CONTENTS, HOW_TO_GET_DATA, LABELS_FILE, MOTION_NAMES, SPLIT_RULES,
-    STYLES, TEST_QUOTA, ClipName, canonical_names, choose_split_rule, content_index, content_label, ensure_xia,
-    holdout_split, list_clips, parse_clip_name, read_labels, reference_split, style_index, style_label,
-    validation_split,
-)
+
+__all__ = ["PREPARED_FORMAT", "SPLITS", "XiaDataset", "PreparedData", "data_hash", "prepare", "load_dataset"]
 
 #: Version of the prepared ``.npz`` layout; 3: windows know whether they are padded, and the
 #: optional validation split.

@@ -37,6 +37,12 @@ from tqdm.auto import tqdm
 
 from smlib.errors import SmlibError
 
+__all__ = [
+    "PREDICTIONS", "SAMPLERS", "DEFAULT_CLIP_X0", "ClipX0", "linear_beta_schedule", "cosine_beta_schedule",
+    "SCHEDULES", "to_x0_eps", "from_x0", "prediction_kind", "split_output", "check_clip_x0", "clamp_x0",
+    "SampleResult", "Callback", "Inpainting", "Diffusion", "drop_labels", "null_labels", "ClassifierFreeGuidance",
+]
+
 #: What a denoiser can predict.
 PREDICTIONS = ("eps", "x0", "v")
 

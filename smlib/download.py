@@ -27,6 +27,11 @@ from tqdm import tqdm
 
 from smlib.errors import DataError
 
+__all__ = [
+    "XIA_COMMIT", "XIA_URL", "REST_FILE", "is_clip_file", "checksums", "sha256_file", "download_subset",
+    "extract_zip", "copy_from_dir", "get_xia",
+]
+
 XIA_COMMIT = "d7c536df5e11c04c9a58a2a6cb62e1a7a7f5e7ce"
 XIA_URL = (
     "https://raw.githubusercontent.com/yujiatay/deep-motion-editing/"

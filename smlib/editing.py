@@ -49,6 +49,12 @@ from smlib.runs import Run
 from smlib.windows import make_windows
 from smlib.xia import CONTENTS, STYLES, parse_clip_name, parse_labels
 
+__all__ = [
+    "METHODS", "GUIDED_STEPS", "load_clip", "check_length", "RootGuidance", "root_of", "with_root", "path_steps",
+    "transfer", "read_path", "path_root", "follow_path", "JOIN_SPAN", "smooth_joins", "smooth_root_joins",
+    "inbetween", "LongClip", "generate_long",
+]
+
 METHODS = ("sdedit", "inversion")
 #: Channels of the local root steps the guidance matches: forward, left and the turn (not the height).
 GUIDED_STEPS = (0, 2, 3)

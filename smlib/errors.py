@@ -6,6 +6,8 @@ Every error smlib raises on bad input is a ``SmlibError`` (a ``ValueError``). Th
 
 from __future__ import annotations
 
+__all__ = ["SmlibError", "BVHError", "DataError", "CheckpointError", "TrainingError", "EvaluationError"]
+
 
 class SmlibError(ValueError):
     """Base class of every error smlib raises on bad input."""

@@ -15,8 +15,8 @@ generated sets have the same count and labels, floors are measured at that count
 windows (label-matched: the same labels), and every interval resamples whole clips. The
 all-window figures of earlier versions are reported beside, labelled ``*_all_windows``.
 
-The measurements themselves live in ``smlib.metrics`` (notebook 07); their names are importable
-from here too.
+The measurements themselves live in ``smlib.metrics`` (notebook 07), the classifiers in
+``smlib.classifiers``.
 """
 
 from __future__ import annotations
@@ -30,26 +30,28 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from smlib.classifiers import (  # noqa: F401  (re-exported)
-    CLASSIFIER_STEPS, CLASSIFIERS_FORMAT, Classifiers, MotionClassifier, classifier_input, classifier_steps,
-    load_classifiers, resolve_classifiers, train_classifiers,
-)
+from smlib.classifiers import Classifiers, classifier_input, resolve_classifiers
 from smlib.config import budget
 from smlib.data import PreparedData
-from smlib.errors import CheckpointError, DataError, EvaluationError  # noqa: F401
+from smlib.errors import DataError, EvaluationError
 from smlib.features import foot_contacts
 from smlib.diffusion import SAMPLERS
 from smlib.files import atomic_write
 from smlib.layout import CONTACT_CHANNELS, N_ROTATION
-from smlib.metrics import (  # noqa: F401  (re-exported)
-    FPS, accuracy, bootstrap_ci, fid, foot_skating, frechet_distance, jitter, joint_positions, kernel_inception_distance,
-    label_matched_indices, matched_real_floor, mean_pairwise_distance, multimodality, nearest_distances,
-    real_floor, resample_rows, root_speed,
+from smlib.metrics import (
+    accuracy, bootstrap_ci, fid, foot_skating, jitter, joint_positions, kernel_inception_distance, matched_real_floor,
+    mean_pairwise_distance, multimodality, nearest_distances, real_floor, root_speed,
 )
 from smlib.normalize import Normalizer
 from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run, check_data
 from smlib.windows import WindowSet
+
+__all__ = [
+    "REFERENCE_SPLITS", "WINDOW_CHOICES", "matched_labels", "GeneratedWindows", "generate_windows",
+    "denoising_error", "jsonable", "reference_windows", "evaluate_model", "clip_predictions", "evaluate_transfer",
+    "format_transfer", "format_metrics",
+]
 
 REFERENCE_SPLITS = ("heldout", "validation")
 WINDOW_CHOICES = ("unpadded", "all")

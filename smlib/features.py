@@ -43,9 +43,12 @@ from .errors import DataError
 from .kinematics import forward_kinematics
 from .rotations import quat_between, quat_mul, quat_normalize, quat_to_matrix, yaw_quat
 
-from .layout import (  # noqa: F401  (the layout is smlib.layout's; these names are re-exported)
-    CONTACT_CHANNELS, N_FEATURES, N_MOTION, POSITION_CHANNELS, ROOT_CHANNELS, ROTATION_CHANNELS, YAW_CHANNEL,
-)
+from .layout import N_FEATURES, N_JOINTS, N_MOTION, POSITION_CHANNELS, ROTATION_CHANNELS, YAW_CHANNEL
+
+__all__ = [
+    "CONTACT_THRESHOLD", "FACING_SIGMA", "UP", "FORWARD", "foot_contacts", "facing_directions",
+    "motion_to_features", "features_to_motion", "joint_positions", "foot_positions", "gait_phase",
+]
 
 CONTACT_THRESHOLD = 0.05  # squared BVH units per 30-fps frame
 FACING_SIGMA = 20.0  # frames
@@ -158,12 +161,12 @@ def features_to_motion(features: np.ndarray, frame_time: float = 1.0 / 30.0) -> 
     features = np.asarray(features, dtype=np.float64)
     if features.ndim != 2 or features.shape[1] not in (N_MOTION, N_FEATURES):
         raise DataError(f"features of shape {features.shape}: expected [T, {N_MOTION}] or [T, {N_FEATURES}]")
-    rotations = quat_normalize(features[:, ROTATION_CHANNELS].reshape(len(features), skeleton.N_JOINTS, 4))
+    rotations = quat_normalize(features[:, ROTATION_CHANNELS].reshape(len(features), N_JOINTS, 4))
     rotations[:, 0] = quat_normalize(quat_mul(yaw_quat(features[:, YAW_CHANNEL]), rotations[:, 0]))
     return skeleton.cmu_motion(rotations, features[:, POSITION_CHANNELS].copy(), frame_time)
 
 
-def joint_positions(features, n_joints: int = skeleton.N_JOINTS):
+def joint_positions(features, n_joints: int = N_JOINTS):
     """World joint positions ``[..., T, n_joints, 3]`` of feature frames ``[..., T, 128|132]``.
 
     The same pose as ``features_to_motion(...).world_positions()``, for any batch shape and on
@@ -172,7 +175,7 @@ def joint_positions(features, n_joints: int = skeleton.N_JOINTS):
     root and both legs down to the toes.
     """
     xp = torch if isinstance(features, torch.Tensor) else np
-    rotations = quat_normalize(features[..., ROTATION_CHANNELS].reshape(*features.shape[:-1], skeleton.N_JOINTS, 4))
+    rotations = quat_normalize(features[..., ROTATION_CHANNELS].reshape(*features.shape[:-1], N_JOINTS, 4))
     root = quat_normalize(quat_mul(yaw_quat(features[..., YAW_CHANNEL]), rotations[..., 0, :]))
     rotations = xp.concatenate([root[..., None, :], rotations[..., 1:n_joints, :]], axis=-2)
     return forward_kinematics(rotations, features[..., POSITION_CHANNELS], skeleton.OFFSETS[:n_joints],

@@ -20,6 +20,8 @@ from typing import IO, Any, Callable, Iterator
 import numpy as np
 import torch
 
+__all__ = ["atomic_destination", "atomic_write", "atomic_write_text", "atomic_write_json", "to_storable", "to_numpy"]
+
 
 @contextlib.contextmanager
 def atomic_destination(path: str | os.PathLike) -> Iterator[Path]:

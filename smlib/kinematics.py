@@ -21,6 +21,8 @@ import torch
 from .errors import SmlibError
 from .rotations import Array, _pair, _xp, quat_mul, quat_normalize, quat_to_matrix
 
+__all__ = ["forward_kinematics"]
+
 
 def _depth_levels(parents: Sequence[int] | np.ndarray, n_joints: int) -> tuple[np.ndarray, list[np.ndarray]]:
     """Checked parents ``[J]`` and the joints grouped by depth in the tree (roots first)."""

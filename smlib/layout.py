@@ -29,6 +29,12 @@ from typing import TypeVar
 import numpy as np
 import torch
 
+__all__ = [
+    "N_JOINTS", "N_ROTATION", "N_ROOT", "N_MOTION", "N_CONTACT", "N_FEATURES", "ROTATION_CHANNELS", "ROOT_CHANNELS",
+    "POSITION_CHANNELS", "GROUND_CHANNELS", "YAW_CHANNEL", "CONTACT_CHANNELS", "Array", "n_diffused", "to_diffused",
+    "from_diffused",
+]
+
 N_JOINTS = 31
 N_ROTATION = 4 * N_JOINTS  # 124 quaternion channels
 N_ROOT = 4  # root x, y, z, yaw

@@ -22,6 +22,11 @@ from torch import Tensor
 from smlib.config import dataclass_from_dict
 from smlib.errors import SmlibError
 
+__all__ = [
+    "TERMS", "HEAD_TERMS", "noise_loss", "foot_contact_loss", "root_loss", "velocity_loss", "acceleration_loss",
+    "foot_skate_loss", "discriminator_loss", "generator_adversarial_loss", "ABLATIONS", "LossWeights", "total_loss",
+]
+
 #: Eq. 12's terms, in the order the trainer logs them.
 TERMS = ("noise", "root", "foot", "velocity", "acceleration", "foot_skate", "adversarial")
 #: Terms that need the multi-task heads.

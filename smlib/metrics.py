@@ -31,6 +31,13 @@ from smlib import features
 from smlib.layout import GROUND_CHANNELS
 from smlib.skeleton import FOOT_JOINTS
 
+__all__ = [
+    "FPS", "accuracy", "frechet_distance", "fid", "kernel_inception_distance", "resample_rows", "bootstrap_ci",
+    "real_floor", "label_matched_indices", "matched_real_floor", "joint_positions", "jitter", "root_speed",
+    "mean_pairwise_distance", "multimodality", "nearest_distances", "foot_skating", "local_positions",
+    "pose_distance", "aligned_pose_distance", "root_path_error", "contact_f1", "seam_jitter", "seam_peaks",
+]
+
 FPS = 30.0
 
 

@@ -34,6 +34,11 @@ from smlib.diffusion import PREDICTIONS, Diffusion, _host_checks
 from smlib.errors import SmlibError
 from smlib.layout import N_CONTACT, N_ROOT
 
+__all__ = [
+    "PRECONDITIONINGS", "FINDLAY_NETWORK", "ModelConfig", "timestep_embedding", "ResBlock", "SelfAttention",
+    "Stage", "Denoiser", "Discriminator", "count_parameters", "model_summary",
+]
+
 PRECONDITIONINGS = ("none", "edm")
 
 

@@ -19,6 +19,8 @@ import torch
 from smlib.errors import DataError
 from smlib.layout import N_MOTION, N_ROTATION
 
+__all__ = ["DEFAULT_STD_FLOOR", "REFERENCE_STD_FLOOR", "Array", "ROOT_FRAMES", "root_steps", "Normalizer"]
+
 #: Default floor on the per-channel std, in quaternion units: 0.01 is about 1.1 degrees of
 #: rotation. Measured on the 56-file subset (rotation split, 40 training clips): the 104 moving
 #: rotation channels have stds from 1e-5 to 0.55 (median 0.024), 26 of them below 0.01 (finger,

@@ -31,6 +31,12 @@ from smlib.features import features_to_motion
 from smlib.layout import CONTACT_CHANNELS, N_FEATURES, N_MOTION
 from smlib.skeleton import FOOT_JOINTS, JOINT_NAMES, PARENTS
 
+__all__ = [
+    "LEFT_COLOR", "RIGHT_COLOR", "CONTACT_COLOR", "PATH_COLOR", "FLOOR_LIGHT", "FLOOR_DARK", "clip_positions",
+    "clip_contacts", "to_z_up", "bone_colors", "plot_pose", "plot_root_path", "animate_grid", "animate",
+    "frame_count", "to_jshtml", "save_gif", "save_mp4", "filmstrip", "plot_architecture",
+]
+
 LEFT_COLOR, RIGHT_COLOR, CONTACT_COLOR = "#c0392b", "#2b4c7e", "#f39c12"
 PATH_COLOR, FLOOR_LIGHT, FLOOR_DARK = "#7f8c8d", "#f4f6f7", "#dde3e8"
 # matplotlib >= 3.10 can hide what falls outside the view box (3-D axes do not clip otherwise).

@@ -32,9 +32,10 @@ from smlib.bvh import Motion, write_bvh
 from smlib.errors import SmlibError
 from smlib.features import features_to_motion, foot_contacts, joint_positions
 from smlib.layout import CONTACT_CHANNELS, N_FEATURES, N_MOTION, POSITION_CHANNELS, ROTATION_CHANNELS, YAW_CHANNEL
-from smlib.metrics import foot_skating  # noqa: F401  (the metric is smlib.metrics'; re-exported)
-from smlib.rotations import fix_quaternion_signs, quat_mul, quat_normalize, quat_to_matrix  # noqa: F401
+from smlib.rotations import fix_quaternion_signs, quat_mul, quat_normalize, quat_to_matrix
 from smlib.skeleton import FOOT_JOINTS, unit_scale
+
+__all__ = ["LEGS", "smooth_features", "contact_targets", "solve_leg_ik", "remove_foot_skating", "export_bvh"]
 
 #: The two leg chains of the CMU skeleton (upper leg, lower leg, foot, toe), left then right.
 #: IK rotates the first three joints of each; the last two are the contact joints (FOOT_JOINTS).

@@ -25,6 +25,12 @@ from smlib.errors import SmlibError
 from smlib.losses import LossWeights
 from smlib.models import FINDLAY_NETWORK, ModelConfig
 
+__all__ = [
+    "PRESETS", "FINAL_TIMESTEP", "BASELINE_NETWORKS", "BASELINES", "VARIANT_NAMES", "TIMESTEP_SAMPLING",
+    "PHYSICAL_WEIGHTINGS", "RESUMABLE_KEYS", "TrainConfig", "apply_variant", "apply_switches", "config_differences",
+    "FAST_MAX_STEPS", "FAST_CHECKPOINT_EVERY", "apply_fast_mode",
+]
+
 PRESETS = ("cpu", "gpu")
 #: The last timestep smlib's DDIM sampling visits: the sample is the model's clean estimate there
 #: (``Diffusion.ddim_sample(final_timestep=...)``; decision D15, chosen on the validation clips).

@@ -24,6 +24,12 @@ import torch
 
 from smlib.errors import SmlibError
 
+__all__ = [
+    "Array", "AXES", "EULER_ORDERS", "quat_normalize", "quat_mul", "quat_conj", "quat_inv", "quat_rotate",
+    "quat_from_axis_angle", "yaw_quat", "quat_between", "euler_to_quat", "quat_to_euler", "quat_to_matrix",
+    "matrix_to_quat", "fix_quaternion_signs",
+]
+
 Array = Union[np.ndarray, torch.Tensor]
 
 AXES = {"x": 0, "y": 1, "z": 2}

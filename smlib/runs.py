@@ -28,12 +28,18 @@ import torch
 from smlib.config import package_dir
 from smlib.diffusion import Diffusion, SampleResult
 from smlib.errors import CheckpointError, SmlibError
-from smlib.files import atomic_write, to_numpy, to_storable  # noqa: F401  (to_numpy re-exported)
+from smlib.files import atomic_write, to_numpy
 from smlib.layout import N_MOTION, from_diffused, n_diffused, to_diffused
 from smlib.models import Denoiser
 from smlib.normalize import Normalizer
 from smlib.recipe import TrainConfig
 from smlib.windows import continuous_quaternion_signs
+
+__all__ = [
+    "CHECKPOINT_FORMAT", "CHECKPOINT_NAME", "SAMPLING_KEYS", "OPTIONAL_KEYS", "pretrained_dir",
+    "pretrained_checkpoint", "parameter_digest", "save_checkpoint", "load_checkpoint", "read_history_rows",
+    "read_history", "Run", "load_run", "export_for_sampling", "check_data",
+]
 
 #: Version of the checkpoint layout; 3: preconditioning, the quaternion-sign convention, the
 #: validation split (a run knows whether it was trained with one).

@@ -19,7 +19,6 @@ generated clips as ``samples.npz``, BVH files, a GIF and an MP4 (what ``smlib sa
 from __future__ import annotations
 
 import os
-import warnings
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -30,22 +29,16 @@ from smlib.diffusion import DEFAULT_CLIP_X0, SAMPLERS, ClassifierFreeGuidance, S
 from smlib.errors import SmlibError
 from smlib.files import atomic_write
 from smlib.postprocess import place_on_floor
-from smlib.editing import METHODS, check_length, load_clip, transfer  # noqa: F401  (transfer re-exported)
+from smlib.editing import check_length, load_clip
 from smlib.recipe import FINAL_TIMESTEP
-from smlib.runs import Run, load_run, pretrained_checkpoint
-from smlib.xia import CONTENTS, STYLES, Labels, grid_labels, parse_clip_name, parse_labels  # noqa: F401
+from smlib.runs import Run
+from smlib.xia import CONTENTS, STYLES, Labels, grid_labels, parse_labels
 
+__all__ = [
+    "decode", "generate", "StyleMixture", "style_vector", "interpolate_styles", "slerp", "encode", "invert",
+    "save_samples", "write_outputs",
+]
 
-
-def default_checkpoint() -> Path:
-    """The pretrained CPU checkpoint shipped with the package (``runs.pretrained_checkpoint``)."""
-    return pretrained_checkpoint()
-
-
-def load_generator(path: str | Path | None = None, device: str | torch.device = "cpu") -> Run:
-    """Deprecated name of ``smlib.runs.load_run`` (which also defaults to the pretrained model)."""
-    warnings.warn("smlib.sampling.load_generator is now smlib.runs.load_run", DeprecationWarning, stacklevel=2)
-    return load_run(path, device)
 
 
 # ----------------------------------------------------------------------------------- decoding

@@ -30,7 +30,11 @@ import numpy as np
 
 from .bvh import Motion
 from .errors import SmlibError
-from .layout import N_JOINTS  # noqa: F401  (re-exported: skeleton.N_JOINTS)
+
+__all__ = [
+    "JOINT_NAMES", "PARENTS", "OFFSETS", "END_SITES", "CHOSEN_JOINTS", "CHOSEN_PARENTS", "FOOT_JOINTS", "KNEES",
+    "ELBOWS", "CONSTANT_JOINTS", "UNIT_METRES", "UNIT_SCALES", "EULER_ORDER", "unit_scale", "cmu_motion",
+]
 
 JOINT_NAMES: tuple[str, ...] = (
     "Hips", "LHipJoint", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase",

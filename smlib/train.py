@@ -53,22 +53,22 @@ from smlib import losses
 from smlib.data import PreparedData, XiaDataset, load_dataset
 from smlib.diffusion import Diffusion, drop_labels
 from smlib.features import foot_positions
-from smlib.errors import CheckpointError, DataError, SmlibError, TrainingError  # noqa: F401 (re-exported)
-from smlib.files import atomic_write_json, atomic_write_text
+from smlib.errors import CheckpointError, DataError, SmlibError, TrainingError
+from smlib.files import atomic_write_json, atomic_write_text, to_storable
 from smlib.layout import n_diffused, to_diffused
 from smlib.models import Denoiser, Discriminator, ModelConfig
 from smlib.normalize import Normalizer
 from smlib.skeleton import FOOT_JOINTS
 from smlib.windows import augmented_windows
-from smlib.recipe import (  # noqa: F401  (re-exported: smlib.train was their home)
-    BASELINES, PHYSICAL_WEIGHTINGS, PRESETS, RESUMABLE_KEYS, TIMESTEP_SAMPLING, TrainConfig, apply_switches,
-    apply_variant, config_differences,
+from smlib.recipe import TrainConfig, config_differences
+from smlib.runs import (
+    CHECKPOINT_FORMAT, CHECKPOINT_NAME, load_checkpoint, parameter_digest, read_history_rows, save_checkpoint,
 )
-from smlib.runs import (  # noqa: F401  (re-exported)
-    CHECKPOINT_FORMAT, CHECKPOINT_NAME, SAMPLING_KEYS, Run, check_data, export_for_sampling, load_checkpoint,
-    load_run, parameter_digest, pretrained_dir, read_history, read_history_rows, save_checkpoint, to_numpy,
-    to_storable,
-)
+
+__all__ = [
+    "active_terms", "EpochBatches", "diffused_channels", "EMA", "hard_contacts", "discriminator_input",
+    "loss_terms", "label_counts", "train", "apply_overrides",
+]
 
 
 def active_terms(cfg: TrainConfig) -> list[str]:

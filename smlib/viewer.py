@@ -38,6 +38,8 @@ from smlib.errors import SmlibError
 from smlib.layout import N_FEATURES, N_MOTION
 from smlib.plotting import FLOOR_DARK, FLOOR_LIGHT, PATH_COLOR, bone_colors, clip_positions, to_z_up
 
+__all__ = ["MIME_TYPE", "MAX_FRAMES", "CONFIG", "Player", "mimebundle", "show", "bone_polylines", "player"]
+
 MIME_TYPE = "application/vnd.plotly.v1+json"
 MAX_FRAMES = 120
 CONFIG = {"displaylogo": False, "scrollZoom": True}

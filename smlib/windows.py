@@ -22,6 +22,11 @@ from smlib.features import mirror_features
 from smlib.layout import N_FEATURES, N_ROTATION
 from smlib.rotations import fix_quaternion_signs
 
+__all__ = [
+    "WINDOW", "STEP", "QUATERNION_SIGNS", "count_windows", "window_slices", "make_windows", "padded_windows",
+    "continuous_quaternion_signs", "WindowSet", "WINDOW_FIELDS", "window_clips",
+]
+
 WINDOW = 32
 STEP = 8
 QUATERNION_SIGNS = ("continuous", "as_is")

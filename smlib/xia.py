@@ -17,7 +17,6 @@ Three splits of the clips, always of whole clips, so no two splits share a frame
 from __future__ import annotations
 
 import os
-import warnings
 from collections import Counter
 from pathlib import Path
 from typing import NamedTuple, Sequence, TypeVar
@@ -27,6 +26,13 @@ import numpy as np
 from smlib import config
 from smlib.download import REST_FILE, is_clip_file
 from smlib.errors import DataError
+
+__all__ = [
+    "STYLES", "CONTENTS", "MOTION_NAMES", "CONTENT_OF_INDEX", "CONTENT_FULL_NAMES", "Labels", "TEST_QUOTA",
+    "HOW_TO_GET_DATA", "ClipName", "style_label", "content_label", "parse_labels", "grid_labels", "parse_clip_name",
+    "LABELS_FILE", "read_labels", "canonical_names", "list_clips", "PathLike", "SPLIT_RULES", "reference_split",
+    "choose_split_rule", "holdout_split", "validation_split", "ensure_xia",
+]
 
 #: Style labels in the reference order (label = position).
 STYLES = ("angry", "childlike", "depressed", "neutral", "old", "proud", "sexy", "strutting")
@@ -91,18 +97,6 @@ def content_label(name: str) -> int:
     if name not in CONTENTS:
         raise DataError(f"unknown content {name!r}; expected one of {', '.join(CONTENTS)}")
     return CONTENTS.index(name)
-
-
-def style_index(name: str) -> int:
-    """Deprecated name of ``style_label``."""
-    warnings.warn("smlib.data.style_index is now style_label", DeprecationWarning, stacklevel=2)
-    return style_label(name)
-
-
-def content_index(name: str) -> int:
-    """Deprecated name of ``content_label`` (it never was a file index)."""
-    warnings.warn("smlib.data.content_index is now content_label", DeprecationWarning, stacklevel=2)
-    return content_label(name)
 
 
 def parse_labels(values: Labels, names: Sequence[str], kind: str) -> list[int]:

@@ -59,7 +59,7 @@ def _reachable(url: str, timeout: float = 5.0) -> bool:
 @pytest.fixture(scope="session")
 def bvh_dir() -> Path:
     from smlib import config, download
-    from smlib.data import ensure_xia
+    from smlib.xia import ensure_xia
     from smlib.errors import DataError
 
     if config.data_dir() is not None:

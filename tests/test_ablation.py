@@ -17,10 +17,11 @@ from smlib import losses
 from smlib.cli import main
 from smlib.data import PreparedData
 from smlib.errors import CheckpointError, SmlibError
-from smlib.evaluate import fid
+from smlib.metrics import fid
 from smlib.diffusion import Diffusion
 from smlib.models import Denoiser
-from smlib.train import active_terms, load_checkpoint
+from smlib.train import active_terms
+from smlib.runs import load_checkpoint
 
 ALL_TERMS = ["noise", "root", "foot", "velocity", "acceleration", "foot_skate", "adversarial"]
 

@@ -18,7 +18,8 @@ from smlib.clips import (
     JOINT_ALIASES, MIN_FPS, Clip, leg_length, match_joints, quat_slerp, read_clip, resample, rest_pose_frames,
 )
 from smlib.errors import BVHError, DataError
-from smlib.features import CONTACT_CHANNELS, POSITION_CHANNELS, ROTATION_CHANNELS, motion_to_features
+from smlib.features import motion_to_features
+from smlib.layout import CONTACT_CHANNELS, POSITION_CHANNELS, ROTATION_CHANNELS
 
 with warnings.catch_warnings():  # bvhio imports PyGLM the old way
     warnings.simplefilter("ignore", PendingDeprecationWarning)

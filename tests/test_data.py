@@ -15,6 +15,8 @@ import torch
 from smlib import data as D
 from smlib.cli import main as cli
 from smlib.errors import BVHError, DataError
+from smlib.windows import count_windows, make_windows
+from smlib.xia import CONTENTS, parse_clip_name
 from synthetic import synthetic_clip, synthetic_subset
 
 
@@ -30,12 +32,12 @@ def test_prepared_counts_follow_the_split_and_window_rule(prepared):
     counts = prepared.counts()
     assert counts["train"]["clips"] == 40 and counts["heldout"]["clips"] == 16
     for split, held in (("train", False), ("heldout", True)):
-        expected = sum(D.count_windows(n) for n in lengths[prepared.clip_heldout == held])
+        expected = sum(count_windows(n) for n in lengths[prepared.clip_heldout == held])
         assert counts[split]["windows"] == expected
-        assert sum(counts[split][c] for c in D.CONTENTS) == expected
+        assert sum(counts[split][c] for c in CONTENTS) == expected
     assert not set(prepared.train.clips) & set(prepared.heldout.clips)
     names = prepared.clip_names
-    assert all(D.parse_clip_name(names[c] + ".bvh").style_label == s
+    assert all(parse_clip_name(names[c] + ".bvh").style_label == s
                for c, s in zip(prepared.train.clips, prepared.train.styles))
     assert "heldout" in prepared.summary() and "rotation" in prepared.summary()
 
@@ -187,7 +189,7 @@ def test_the_public_subset(xia, bvh_dir):
     assert [len(c) for c in xia.clips] == [math.ceil(frames[n] / 4) for n in xia.clip_names]
     for split, held in (("train", False), ("heldout", True)):
         lengths = [len(c) for c, h in zip(xia.clips, xia.clip_heldout) if h == held]
-        assert counts[split]["windows"] == sum(map(D.count_windows, lengths))
+        assert counts[split]["windows"] == sum(map(count_windows, lengths))
         assert all(counts[split][c] > 0 for c in ("walk", "run", "jump", "kick", "punch"))
     assert (counts["train"]["windows"], counts["heldout"]["windows"]) == (191, 84)
     constant = xia.normalizer.constant
@@ -198,7 +200,7 @@ def test_the_public_subset(xia, bvh_dir):
 
 def test_windows_have_continuous_quaternion_signs(xia):
     """Same rotations as the reference windows, no hemisphere jumps, and mean w >= 0 per track."""
-    as_is = np.concatenate([D.make_windows(xia.clips[i]) for i in np.flatnonzero(~xia.clip_heldout)])
+    as_is = np.concatenate([make_windows(xia.clips[i]) for i in np.flatnonzero(~xia.clip_heldout)])
     q = xia.train.windows[..., :124].reshape(*as_is.shape[:2], 31, 4)
     q_ref = as_is[..., :124].reshape(q.shape)
     assert np.allclose(np.abs((q * q_ref).sum(-1)), 1.0, atol=1e-12)  # q = +-q_ref
@@ -214,7 +216,7 @@ def test_as_is_signs_keep_the_reference_windows(bvh_dir, tmp_path):
     data = D.load_dataset(bvh_dir, quaternion_signs="as_is", progress=False, cache_dir=tmp_path)
     assert data.quaternion_signs == "as_is"
     held = np.flatnonzero(data.clip_heldout)
-    assert np.array_equal(data.heldout.windows, np.concatenate([D.make_windows(data.clips[i]) for i in held]))
+    assert np.array_equal(data.heldout.windows, np.concatenate([make_windows(data.clips[i]) for i in held]))
     assert D.PreparedData.load(next(tmp_path.glob("*-as_is-*.npz"))).quaternion_signs == "as_is"
     with pytest.raises(DataError, match="quaternion_signs"):
         D.load_dataset(bvh_dir, quaternion_signs="canonical", cache_dir=tmp_path)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from smlib import cli, data, download
+from smlib import cli, download, xia
 from smlib.errors import DataError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -113,11 +113,11 @@ def test_ensure_xia_downloads_once_into_its_folder(served, tmp_path, monkeypatch
     monkeypatch.delenv("SMLIB_DATA", raising=False)
     monkeypatch.setenv("SMLIB_XIA_URL", server.url)
     dest = tmp_path / "cache" / "bvh"
-    assert data.ensure_xia(dest) == dest and len(list(dest.glob("*.bvh"))) == 56
-    assert data.ensure_xia(dest) == dest and len(server.requests) == 56
+    assert xia.ensure_xia(dest) == dest and len(list(dest.glob("*.bvh"))) == 56
+    assert xia.ensure_xia(dest) == dest and len(server.requests) == 56
     monkeypatch.setenv("SMLIB_XIA_URL", "http://127.0.0.1:1/")
     with pytest.raises(DataError, match=r"(?s)could not be fetched.*smlib download.*mocap_xia.zip"):
-        data.ensure_xia(tmp_path / "other")
+        xia.ensure_xia(tmp_path / "other")
 
 
 def make_zip(path: Path, files: dict[str, bytes]) -> Path:

@@ -12,11 +12,15 @@ import torch
 
 import smlib.evaluate as E
 import smlib.train as T
+from smlib.classifiers import Classifiers, load_classifiers
 from smlib.cli import main
 from smlib.data import PreparedData
 from smlib.diffusion import Diffusion
-from smlib.errors import CheckpointError
+from smlib.errors import CheckpointError, EvaluationError
+from smlib.metrics import fid
 from smlib.models import Denoiser, ModelConfig
+from smlib.recipe import TrainConfig
+from smlib.runs import Run, load_run
 
 TINY = ModelConfig(width=16, width_mult=(1, 2), attention_levels=(), mid_attention=False, n_heads=2,
                    cond_dim=32, head_width=16, norm_groups=8, disc_width=16)
@@ -25,8 +29,8 @@ TINY = ModelConfig(width=16, width_mult=(1, 2), attention_levels=(), mid_attenti
 @pytest.fixture(scope="module")
 def tiny_run(xia: PreparedData, tmp_path_factory) -> Path:
     """A real (2-step) training run: randomly initialised for all practical purposes."""
-    cfg = T.TrainConfig(model=TINY, batch_size=8, max_steps=2, checkpoint_every=2, log_every=1, seed=3,
-                        device="cpu")
+    cfg = TrainConfig(model=TINY, batch_size=8, max_steps=2, checkpoint_every=2, log_every=1, seed=3,
+                      device="cpu")
     out = tmp_path_factory.mktemp("run")
     T.train(cfg, xia, out, progress=False)
     return out
@@ -41,8 +45,8 @@ def test_matched_labels_follow_the_held_out_distribution():
     assert pairs.count((0, 3)) in (4, 5) and pairs.count((1, 4)) in (2, 3) and len(pairs) == 10
 
 
-def test_evaluate_model_end_to_end(tiny_run: Path, xia: PreparedData, classifiers: E.Classifiers, tmp_path: Path):
-    run = T.load_run(tiny_run)
+def test_evaluate_model_end_to_end(tiny_run: Path, xia: PreparedData, classifiers: Classifiers, tmp_path: Path):
+    run = load_run(tiny_run)
     dump = tmp_path / "features.npz"
     metrics = E.evaluate_model(run, xia, classifiers, n_samples=40, sampling_steps=4, seed=1, n_boot=20,
                                features_path=dump, windows="all")
@@ -58,7 +62,7 @@ def test_evaluate_model_end_to_end(tiny_run: Path, xia: PreparedData, classifier
     assert metrics["content_accuracy_real"] == classifiers.report["heldout_content_accuracy"]
     features = np.load(dump)
     assert features["generated"].shape == (40, 256) and features["real"].shape == (len(xia.heldout), 256)
-    assert E.fid(features["real"], features["generated"]) == pytest.approx(metrics["fid"], rel=1e-12)
+    assert fid(features["real"], features["generated"]) == pytest.approx(metrics["fid"], rel=1e-12)
     # the real floors draw TRAINING windows (at the generated count, or label-matched) against the held-out ones
     from smlib.metrics import matched_real_floor, real_floor
 
@@ -76,18 +80,18 @@ def test_evaluate_model_end_to_end(tiny_run: Path, xia: PreparedData, classifier
 def test_generate_windows_of_a_model_without_heads(xia: PreparedData):
     cfg = dataclasses.replace(TINY, multitask=False, n_channels=len(xia.normalizer.active) + 4)
     torch.manual_seed(0)
-    run = T.Run(model=Denoiser(cfg).eval(), diffusion=Diffusion(), normalizer=xia.normalizer,
-                config=T.TrainConfig(model=cfg), step=0, history={}, data_hash=xia.data_hash, path=Path("x"))
+    run = Run(model=Denoiser(cfg).eval(), diffusion=Diffusion(), normalizer=xia.normalizer,
+                config=TrainConfig(model=cfg), step=0, history={}, data_hash=xia.data_hash, path=Path("x"))
     gen = E.generate_windows(run, np.array([0, 1, 2]), np.array([0, 1, 2]), sampling_steps=3)
     assert gen.raw.shape == (3, 32, 132) and gen.contacts_from == "rule"
     assert set(np.unique(gen.raw[..., 128:])) <= {0.0, 1.0}
 
 
-def test_evaluate_rejects_bad_requests(tiny_run: Path, xia: PreparedData, classifiers: E.Classifiers):
-    run = T.load_run(tiny_run)
-    with pytest.raises(E.EvaluationError, match="at least 2 generated"):
+def test_evaluate_rejects_bad_requests(tiny_run: Path, xia: PreparedData, classifiers: Classifiers):
+    run = load_run(tiny_run)
+    with pytest.raises(EvaluationError, match="at least 2 generated"):
         E.evaluate_model(run, xia, classifiers, n_samples=1, sampling_steps=2)
-    with pytest.raises(E.EvaluationError, match="unknown sampler 'plms'"):
+    with pytest.raises(EvaluationError, match="unknown sampler 'plms'"):
         E.evaluate_model(run, xia, classifiers, n_samples=4, sampler="plms")
     stranger = dataclasses.replace(classifiers, data_hash="f" * 64)
     with pytest.raises(CheckpointError, match="classifiers were trained on data ffffffffffff"):
@@ -106,8 +110,8 @@ def test_cli_writes_metrics_and_trains_missing_classifiers(tiny_run: Path, xia: 
     assert "training them" in text and "FID (content features" in text
     metrics = json.loads(out.read_text())
     features = np.load(dump)
-    assert E.fid(features["real"], features["generated"]) == pytest.approx(metrics["fid"], rel=1e-12)
-    assert cls.is_file() and E.load_classifiers(cls, xia).data_hash == xia.data_hash
+    assert fid(features["real"], features["generated"]) == pytest.approx(metrics["fid"], rel=1e-12)
+    assert cls.is_file() and load_classifiers(cls, xia).data_hash == xia.data_hash
 
 
 def test_cli_reports_a_missing_checkpoint(tmp_path: Path, capsys):
@@ -117,8 +121,8 @@ def test_cli_reports_a_missing_checkpoint(tmp_path: Path, capsys):
 
 
 def test_evaluate_transfer_keeps_the_root_and_scores_every_clip_and_style(tiny_run: Path, xia: PreparedData,
-                                                                          classifiers: E.Classifiers):
-    run = T.load_run(tiny_run)
+                                                                          classifiers: Classifiers):
+    run = load_run(tiny_run)
     result = E.evaluate_transfer(run, xia, classifiers, t0s=(0.1,), methods=("sdedit",), sampling_steps=3,
                                  say=lambda *a: None)
     n_clips = int((xia.clip_split == "heldout").sum())
@@ -151,7 +155,7 @@ def test_the_committed_headline_numbers_are_what_the_pretrained_model_gives(xia:
     """results/pretrained_cpu_metrics.json is reproduced by evaluating the packaged model afresh."""
     committed = json.loads((Path(__file__).resolve().parent.parent / "results" / "pretrained_cpu_metrics.json")
                            .read_text())
-    run = T.load_run()
+    run = load_run()
     metrics = E.evaluate_model(run, xia, None, sampling_steps=committed["sampling_steps"], seed=committed["seed"],
                                final_timestep=committed["final_timestep"], n_boot=200, say=lambda *a: None)
     assert metrics["n_generated"] == committed["n_generated"] and metrics["data_hash"] == committed["data_hash"]

@@ -96,11 +96,11 @@ def test_unavailable_switches_a_function_off_under_every_name_and_puts_it_back()
     alias = smlib.windows.make_windows
     diffusion = smlib.diffusion.Diffusion()
     bound = diffusion.q_sample
-    reach = {"an alias": lambda: alias(None), "a re-export": lambda: smlib.data.make_windows(None),
+    reach = {"an alias": lambda: alias(None), "a module that imports it": lambda: smlib.data.window_clips(None),
              "a partial": functools.partial(original, None), "a bound method saved before": lambda: bound(None, 0),
              "a default argument": lambda f=original: f(None), "a class": lambda: smlib.diffusion.Diffusion()}
-    with checks.unavailable("smlib.windows.make_windows", "smlib.diffusion.Diffusion.q_sample",
-                            "smlib.diffusion.Diffusion"):
+    with checks.unavailable("smlib.windows.make_windows", "smlib.windows.window_clips",
+                            "smlib.diffusion.Diffusion.q_sample", "smlib.diffusion.Diffusion"):
         for what, call in reach.items():
             with pytest.raises(checks.ExerciseError, match="switched off"):
                 call()

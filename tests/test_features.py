@@ -10,7 +10,7 @@ import pytest
 
 from smlib import skeleton
 from smlib.bvh import read_bvh, write_bvh
-from smlib.data import STYLES, parse_clip_name
+from smlib.xia import STYLES, parse_clip_name
 from smlib.errors import DataError
 from smlib.features import (
     facing_directions,

@@ -8,16 +8,11 @@ from scipy.ndimage import gaussian_filter1d
 from smlib.bvh import read_bvh
 from smlib.errors import SmlibError
 from smlib.features import features_to_motion, motion_to_features
+from smlib.metrics import foot_skating
 from smlib.postprocess import (
-    contact_targets,
-    export_bvh,
-    fix_quaternion_signs,
-    foot_skating,
-    place_on_floor,
-    remove_foot_skating,
-    smooth_features,
-    solve_leg_ik,
+    contact_targets, export_bvh, place_on_floor, remove_foot_skating, smooth_features, solve_leg_ik,
 )
+from smlib.rotations import fix_quaternion_signs
 from smlib.rotations import quat_mul
 from smlib.skeleton import FOOT_JOINTS
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from smlib import train as T
+from smlib import recipe, runs, train as T
 from smlib.data import PreparedData
 from smlib.errors import CheckpointError
 from tiny import states_equal, subset, tiny_config
@@ -22,8 +22,8 @@ def small(xia: PreparedData) -> PreparedData:
 
 def test_load_run_round_trip_and_data_check(xia, small, tmp_path):
     T.train(tiny_config(max_steps=3), small, tmp_path, progress=False)
-    run = T.load_run(tmp_path / "checkpoint.pt")
-    state = T.load_checkpoint(tmp_path)
+    run = runs.load_run(tmp_path / "checkpoint.pt")
+    state = runs.load_checkpoint(tmp_path)
     assert run.step == 3 and not run.model.training
     assert states_equal(run.model.state_dict(), state["ema"])  # sampling uses the EMA weights
     assert run.diffusion.num_timesteps == 1000 and run.history["step"].tolist() == [1, 2, 3]
@@ -34,13 +34,13 @@ def test_load_run_round_trip_and_data_check(xia, small, tmp_path):
     assert run.features(out["eps"], out["root"], out["contacts"]).shape == (2, 32, 132)
     smooth = run.features(out["eps"], out["root"], out["contacts"], out["root_velocity"])
     assert smooth.shape == (2, 32, 132) and torch.isfinite(smooth).all()
-    T.check_data(run, small)
+    runs.check_data(run, small)
     with pytest.raises(CheckpointError, match="hash"):
-        T.check_data(run, dataclasses.replace(small, data_hash="0" * 64))
+        runs.check_data(run, dataclasses.replace(small, data_hash="0" * 64))
 
-    slim = T.export_for_sampling(tmp_path, tmp_path / "pretrained")
+    slim = runs.export_for_sampling(tmp_path, tmp_path / "pretrained")
     assert slim.stat().st_size < 0.5 * (tmp_path / "checkpoint.pt").stat().st_size
-    light = T.load_run(slim.parent)
+    light = runs.load_run(slim.parent)
     assert states_equal(light.model.state_dict(), run.model.state_dict()) and light.step == 3
     assert light.history["step"].tolist() == [1, 2, 3]
     with pytest.raises(CheckpointError, match="slim checkpoint"):
@@ -53,11 +53,11 @@ def test_the_pretrained_cpu_model_is_the_cpu_preset(monkeypatch):
     device it ran on aside), its checkpoint loads, and its normaliser has the root-velocity unit its
     head needs."""
     monkeypatch.delenv("SMLIB_FAST", raising=False)
-    folder = T.pretrained_dir()
+    folder = runs.pretrained_dir()
     saved = json.loads((folder / "config.json").read_text())
-    assert T.config_differences(saved, T.TrainConfig.preset("cpu").to_dict(), ignore=("device",)) == []
+    assert recipe.config_differences(saved, recipe.TrainConfig.preset("cpu").to_dict(), ignore=("device",)) == []
     assert saved["device"] in ("auto", "cpu")
-    run = T.load_run(folder / "checkpoint.pt")
+    run = runs.load_run(folder / "checkpoint.pt")
     assert run.step == saved["max_steps"] and run.normalizer.root_velocity_std is not None
     assert run.config.to_dict() == saved
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from smlib import sampling
+from smlib import editing, sampling, xia
 from smlib.bvh import read_bvh
 from smlib.cli import main
 from smlib.diffusion import Diffusion
@@ -29,14 +29,14 @@ def run(clips):
 
 
 def test_labels_parse_names_ids_lists_and_all():
-    assert sampling.parse_labels("all", ("a", "b", "c"), "style") == [0, 1, 2]
-    assert sampling.parse_labels("c,a", ("a", "b", "c"), "style") == [2, 0]
-    assert sampling.parse_labels(["b", 2], ("a", "b", "c"), "style") == [1, 2]
+    assert xia.parse_labels("all", ("a", "b", "c"), "style") == [0, 1, 2]
+    assert xia.parse_labels("c,a", ("a", "b", "c"), "style") == [2, 0]
+    assert xia.parse_labels(["b", 2], ("a", "b", "c"), "style") == [1, 2]
     with pytest.raises(SmlibError, match="unknown style 'happy'; valid styles: angry, childlike"):
-        sampling.grid_labels("happy", "walk")
+        xia.grid_labels("happy", "walk")
     with pytest.raises(SmlibError, match="valid contents: walk, run, jump, kick, punch, trans"):
-        sampling.grid_labels("old", "dance")
-    styles, contents = sampling.grid_labels("all", "walk,run", n=2)
+        xia.grid_labels("old", "dance")
+    styles, contents = xia.grid_labels("all", "walk,run", n=2)
     assert len(styles) == 32 and styles[:4].tolist() == [0, 0, 0, 0] and contents[:4].tolist() == [0, 0, 1, 1]
 
 
@@ -98,28 +98,28 @@ def test_slerp_keeps_the_norm_of_gaussian_latents():
 
 def test_transfer_sdedit_and_inversion(run, bvh_dir, clips):
     path = bvh_dir / SOURCE
-    out = sampling.transfer(run, path, "all", t0=0.3, sampling_steps=10)
+    out = editing.transfer(run, path, "all", t0=0.3, sampling_steps=10)
     assert out.shape == (8, 82, 132) and np.isfinite(out).all()
     assert not np.allclose(out[0], out[4])  # styles differ
     # t0 = 0 keeps the clip's rotations: one step at t = 0, where the noise is only 1% of a z-score
-    kept = sampling.transfer(run, clips["neutral_01_000"], "old", t0=0.0, sampling_steps=10, source_content="walk")
+    kept = editing.transfer(run, clips["neutral_01_000"], "old", t0=0.0, sampling_steps=10, source_content="walk")
     q_in = clips["neutral_01_000"][:, :124].reshape(82, 31, 4)
     distance = lambda q: 1 - np.abs((q_in * q[:, :124].reshape(82, 31, 4)).sum(-1))
     # within ~5 degrees: 82 frames are two transfer windows, and the join smoothing carries the
     # step's noise a few frames on (one window: ~3 degrees)
     assert distance(kept[0]).max() < 1e-3
     assert distance(out[3]).max() > 100 * distance(kept[0]).max()
-    inverted = sampling.transfer(run, path, ["old", "proud"], t0=0.5, method="inversion", sampling_steps=10)
+    inverted = editing.transfer(run, path, ["old", "proud"], t0=0.5, method="inversion", sampling_steps=10)
     assert inverted.shape == (2, 82, 132)
-    assert np.array_equal(inverted, sampling.transfer(run, path, ["old", "proud"], t0=0.5, method="inversion", sampling_steps=10))
+    assert np.array_equal(inverted, editing.transfer(run, path, ["old", "proud"], t0=0.5, method="inversion", sampling_steps=10))
     latent = sampling.invert(run, path, sampling_steps=10)
     assert latent.shape == (1, 104, 82)
     with pytest.raises(SmlibError, match="source_style"):
-        sampling.transfer(run, clips["neutral_01_000"], "old", method="inversion", source_content="walk")
+        editing.transfer(run, clips["neutral_01_000"], "old", method="inversion", source_content="walk")
     with pytest.raises(SmlibError, match="content"):
-        sampling.transfer(run, clips["neutral_01_000"], "old")
+        editing.transfer(run, clips["neutral_01_000"], "old")
     with pytest.raises(SmlibError, match="sdedit, inversion"):
-        sampling.transfer(run, path, "old", method="magic")
+        editing.transfer(run, path, "old", method="magic")
 
 
 def test_model_without_heads_diffuses_the_root_too(run):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from smlib import skeleton
+from smlib import layout, skeleton
 from smlib.bvh import read_bvh
 from smlib.errors import SmlibError
 
@@ -32,7 +32,7 @@ def test_heights_in_the_docstring_are_measured(bvh_dir) -> None:
 
 def test_the_joint_table_has_the_layouts_joint_count():
     from smlib import layout
-    assert len(skeleton.JOINT_NAMES) == len(skeleton.PARENTS) == layout.N_JOINTS == skeleton.N_JOINTS
+    assert len(skeleton.JOINT_NAMES) == len(skeleton.PARENTS) == layout.N_JOINTS
 
 
 def _other_side(name: str) -> str:
@@ -46,11 +46,11 @@ def _other_side(name: str) -> str:
 
 def test_mirror_partners_swap_left_and_right_and_keep_the_spine() -> None:
     partner = np.array(skeleton.MIRROR_JOINTS)
-    np.testing.assert_array_equal(partner[partner], np.arange(skeleton.N_JOINTS))  # an involution
+    np.testing.assert_array_equal(partner[partner], np.arange(layout.N_JOINTS))  # an involution
     for joint, other in enumerate(partner):
         assert skeleton.JOINT_NAMES[other] == _other_side(skeleton.JOINT_NAMES[joint])
         parent = skeleton.PARENTS[joint]
         assert skeleton.PARENTS[other] == (-1 if parent < 0 else partner[parent])  # the same chain on the other side
-    assert (partner != np.arange(skeleton.N_JOINTS)).sum() == 24  # 12 pairs; the hips, spine and head stay
+    assert (partner != np.arange(layout.N_JOINTS)).sum() == 24  # 12 pairs; the hips, spine and head stay
     feet = [skeleton.FOOT_JOINTS[k] for k in skeleton.MIRROR_CONTACTS]
     assert feet == [partner[j] for j in skeleton.FOOT_JOINTS]

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from smlib import cli, losses
+from smlib import cli, errors, losses, recipe, runs
 from smlib import train as T
 from smlib.data import PreparedData
 from smlib.windows import WindowSet
@@ -85,12 +85,12 @@ def test_resume_equals_uninterrupted_run_bit_for_bit(small, tmp_path):
     torch.manual_seed(12345)
     torch.rand(1000)  # a caller that drew something else in between
     T.train(cfg, small, tmp_path / "resumed", resume=True, progress=False)
-    a = T.load_checkpoint(tmp_path / "straight")
-    b = T.load_checkpoint(tmp_path / "resumed")
+    a = runs.load_checkpoint(tmp_path / "straight")
+    b = runs.load_checkpoint(tmp_path / "resumed")
     assert a["step"] == b["step"] == 6
     for key in ("model", "ema", "disc", "opt", "disc_opt"):
         assert states_equal(a[key], b[key]), key
-    rows = T.read_history(tmp_path / "resumed")
+    rows = runs.read_history(tmp_path / "resumed")
     assert rows["step"].tolist() == list(range(1, 7))  # resumed history continues, no duplicates
 
 
@@ -103,7 +103,7 @@ def test_a_run_depends_on_its_seed_only(small, tmp_path):
     torch.manual_seed(999)
     T.train(cfg, small, tmp_path / "b", progress=False)
     T.train(dataclasses.replace(cfg, seed=4), small, tmp_path / "c", progress=False)
-    a, b, c = (T.load_checkpoint(tmp_path / name)["model"] for name in "abc")
+    a, b, c = (runs.load_checkpoint(tmp_path / name)["model"] for name in "abc")
     assert states_equal(a, b) and not states_equal(a, c)
 
 
@@ -121,7 +121,7 @@ def test_crash_while_saving_keeps_the_previous_checkpoint(small, tmp_path, monke
         T.train(dataclasses.replace(cfg, max_steps=6), small, tmp_path, resume=True, progress=False)
     monkeypatch.undo()
     assert (tmp_path / "checkpoint.pt").read_bytes() == before
-    assert T.load_checkpoint(tmp_path)["step"] == 3
+    assert runs.load_checkpoint(tmp_path)["step"] == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt", "config.json", "history.csv"]
 
 
@@ -135,15 +135,15 @@ def test_non_finite_loss_stops_with_step_and_term(small, tmp_path, monkeypatch):
         return value * float("nan") if calls["n"] == 5 else value
 
     monkeypatch.setattr(losses, "foot_contact_loss", foot_goes_nan)
-    with pytest.raises(T.TrainingError, match=r"step 5: non-finite loss term\(s\) foot=nan.*step 3"):
+    with pytest.raises(errors.TrainingError, match=r"step 5: non-finite loss term\(s\) foot=nan.*step 3"):
         T.train(tiny_config(max_steps=8, checkpoint_every=3), small, tmp_path, progress=False)
-    assert T.load_checkpoint(tmp_path)["step"] == 3
+    assert runs.load_checkpoint(tmp_path)["step"] == 3
     assert not [p for p in tmp_path.iterdir() if ".tmp" in p.name]
 
 
 def test_alpha_bar_weighting_tames_the_physical_terms(small, tmp_path):
     first = {w: T.train(tiny_config(max_steps=1, physical_weighting=w), small, tmp_path / w,
-                        progress=False) for w in T.PHYSICAL_WEIGHTINGS}
+                        progress=False) for w in recipe.PHYSICAL_WEIGHTINGS}
     for term in ("velocity", "acceleration"):  # eps errors amplified by 1/sqrt(alpha_bar_t)
         assert first["none"][term][0] > 20 * first["alpha_bar"][term][0], term
     assert first["none"]["noise"] == first["alpha_bar"]["noise"]  # the same draws
@@ -162,11 +162,11 @@ def test_physical_target_data_matches_the_clip_instead_of_zero(small, tmp_path):
 
 
 def test_switched_off_terms_are_absent_and_carry_no_gradient(small, tmp_path):
-    cfg = T.apply_switches(tiny_config(max_steps=3), no_root=True, no_physical=True, no_disc=True)
+    cfg = recipe.apply_switches(tiny_config(max_steps=3), no_root=True, no_physical=True, no_disc=True)
     history = T.train(cfg, small, tmp_path, progress=False)
     assert not {"root", "velocity", "acceleration", "adversarial", "disc"} & set(history)
     assert {"noise", "foot", "total"} <= set(history)
-    state = T.load_checkpoint(tmp_path)
+    state = runs.load_checkpoint(tmp_path)
     assert state["disc"] is None and state["disc_opt"] is None
     torch.manual_seed(cfg.seed)
     initial = Denoiser(dataclasses.replace(cfg.model, n_channels=104)).state_dict()
@@ -175,12 +175,12 @@ def test_switched_off_terms_are_absent_and_carry_no_gradient(small, tmp_path):
     assert not torch.equal(state["model"]["contact_head.0.weight"], initial["contact_head.0.weight"])
 
 
-@pytest.mark.parametrize("baseline", T.BASELINES)
+@pytest.mark.parametrize("baseline", recipe.BASELINES)
 def test_baselines_train_and_diffuse_the_root(small, tmp_path, baseline):
-    cfg = T.apply_switches(tiny_config(max_steps=2), baseline=baseline)
+    cfg = recipe.apply_switches(tiny_config(max_steps=2), baseline=baseline)
     history = T.train(cfg, small, tmp_path, progress=False)
     assert set(T.active_terms(cfg)) <= set(history)
-    run = T.load_run(tmp_path)
+    run = runs.load_run(tmp_path)
     assert run.config.model.n_channels == 104 + 4
     x0 = torch.zeros(2, 108, 32)
     assert run.features(x0).shape == (2, 32, 132)
@@ -188,10 +188,10 @@ def test_baselines_train_and_diffuse_the_root(small, tmp_path, baseline):
 
 def test_bad_checkpoints_and_folders(small, tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint file"):
-        T.load_run(tmp_path / "nothing")
+        runs.load_run(tmp_path / "nothing")
     (tmp_path / "junk.pt").write_bytes(os.urandom(256))
     with pytest.raises(CheckpointError, match="not a readable smlib checkpoint"):
-        T.load_run(tmp_path / "junk.pt")
+        runs.load_run(tmp_path / "junk.pt")
 
     cfg = tiny_config(max_steps=3)
     T.train(cfg, small, tmp_path / "run", progress=False)
@@ -218,7 +218,7 @@ def test_bad_checkpoints_and_folders(small, tmp_path):
     with pytest.raises(DataError, match="style label 8 outside 0..7"):
         T.train(cfg, dataclasses.replace(small, train=ninth_style), tmp_path / "odd", progress=False)
     with pytest.raises(SmlibError, match="unknown training preset"):
-        T.TrainConfig.preset("tiny")
+        recipe.TrainConfig.preset("tiny")
 
 
 def test_cli_smoke(npz, tmp_path, capsys):
@@ -228,11 +228,11 @@ def test_cli_smoke(npz, tmp_path, capsys):
             "--seed", "5", "--no-foot", "--quiet"]
     assert cli.main([*args, "--max-steps", "2"]) == 0
     assert "trained to step 2" in capsys.readouterr().out
-    run = T.load_run(tmp_path / "run")
+    run = runs.load_run(tmp_path / "run")
     assert run.step == 2 and run.config.seed == 5 and not run.config.losses.use_foot
     assert "foot" not in run.history
     assert cli.main([*args, "--max-steps", "3", "--resume"]) == 0
-    assert T.load_run(tmp_path / "run").step == 3
+    assert runs.load_run(tmp_path / "run").step == 3
     assert cli.main([*args, "--max-steps", "4"]) == 1  # exists, neither --resume nor --overwrite
     assert "already holds a run" in capsys.readouterr().err
     assert cli.main(["train", "--config", str(tmp_path / "missing.json"), "--out", str(tmp_path)]) == 1
@@ -251,13 +251,13 @@ def test_ddp_two_ranks_end_identical(npz, tmp_path):
                "--out", str(tmp_path / "run"), "--quiet"]
     result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-3000:]
-    state = T.load_checkpoint(tmp_path / "run")
+    state = runs.load_checkpoint(tmp_path / "run")
     assert state["data_position"]["world_size"] == 2 and state["step"] == 3
     digests = state["param_digests"]
     assert len(digests) == 2 and digests[0] == digests[1]
     model = Denoiser(ModelConfig.from_dict(state["config"]["model"]))
     model.load_state_dict(state["model"])
-    assert T.parameter_digest(model) == digests[0]
+    assert runs.parameter_digest(model) == digests[0]
 
 
 
@@ -340,19 +340,19 @@ def test_foot_skate_term_trains_and_is_off_in_the_paper_form(small, tmp_path):
     history = T.train(cfg, small, tmp_path, progress=False)
     assert "foot_skate" in history and np.isfinite(history["foot_skate"]).all()
     assert "foot_skate" not in T.active_terms(tiny_config())
-    assert "foot_skate" not in T.active_terms(T.apply_switches(cfg, no_physical=True))
+    assert "foot_skate" not in T.active_terms(recipe.apply_switches(cfg, no_physical=True))
 
 
 def test_set_overrides_reach_nested_fields_and_name_bad_keys():
-    cfg = T.apply_overrides(T.TrainConfig(), ["model.width=48", "losses.velocity=10", "lr=1e-4",
+    cfg = T.apply_overrides(recipe.TrainConfig(), ["model.width=48", "losses.velocity=10", "lr=1e-4",
                                                "model.width_mult=[1,2]", "model.preconditioning=edm",
                                                "model.prediction=x0"])
     assert (cfg.model.width, cfg.losses.velocity, cfg.lr, cfg.model.width_mult) == (48, 10.0, 1e-4, (1, 2))
     assert cfg.model.preconditioning == "edm" and isinstance(cfg.losses.velocity, float)
     with pytest.raises(SmlibError, match="unknown key 'widht'"):
-        T.apply_overrides(T.TrainConfig(), ["model.widht=3"])
+        T.apply_overrides(recipe.TrainConfig(), ["model.widht=3"])
     with pytest.raises(SmlibError, match="expected KEY=VALUE"):
-        T.apply_overrides(T.TrainConfig(), ["model.width"])
+        T.apply_overrides(recipe.TrainConfig(), ["model.width"])
 
 
 def test_augmented_runs_resume_bit_for_bit_and_see_more_windows(small, tmp_path):
@@ -363,12 +363,12 @@ def test_augmented_runs_resume_bit_for_bit_and_see_more_windows(small, tmp_path)
     T.train(cfg, small, tmp_path / "straight", progress=False)
     T.train(dataclasses.replace(cfg, max_steps=2), small, tmp_path / "resumed", progress=False)
     history = T.train(cfg, small, tmp_path / "resumed", resume=True, progress=False)
-    a, b = (T.load_checkpoint(tmp_path / name) for name in ("straight", "resumed"))
+    a, b = (runs.load_checkpoint(tmp_path / name) for name in ("straight", "resumed"))
     for key in ("model", "ema", "disc", "opt", "disc_opt"):
         assert states_equal(a[key], b[key]), key
     assert np.all(np.array(history["r1"]) > 0)
     T.train(dataclasses.replace(cfg, r1_gamma=0.0), small, tmp_path / "off", progress=False)
-    assert not states_equal(a["disc"], T.load_checkpoint(tmp_path / "off")["disc"])  # the penalty trains D
+    assert not states_equal(a["disc"], runs.load_checkpoint(tmp_path / "off")["disc"])  # the penalty trains D
 
 
 def test_r1_penalty_is_half_gamma_times_the_squared_input_gradient():

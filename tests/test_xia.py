@@ -170,9 +170,3 @@ def test_validation_split_carves_decision_clips_out_of_the_training_clips():
     with pytest.raises(DataError, match="unknown validation rule"):
         X.validation_split(train, "random")
 
-
-def test_the_old_label_helper_names_still_work_and_say_their_new_names():
-    with pytest.deprecated_call():
-        assert X.style_index("old") == X.style_label("old") == 4
-    with pytest.deprecated_call():
-        assert X.content_index("kick") == X.content_label("kick") == 3

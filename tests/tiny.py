@@ -6,7 +6,7 @@ import dataclasses
 
 import torch
 
-from smlib import train as T
+from smlib import recipe
 from smlib.data import PreparedData
 from smlib.diffusion import Diffusion
 from smlib.models import Denoiser, ModelConfig
@@ -17,8 +17,8 @@ TINY = ModelConfig(width=16, width_mult=(1, 2), attention_levels=(1,), n_heads=2
                    head_width=16, norm_groups=8, disc_width=16)
 
 
-def tiny_config(**changes) -> T.TrainConfig:
-    base = T.TrainConfig(model=TINY, batch_size=8, lr=1e-3, max_steps=6, checkpoint_every=3,
+def tiny_config(**changes) -> recipe.TrainConfig:
+    base = recipe.TrainConfig(model=TINY, batch_size=8, lr=1e-3, max_steps=6, checkpoint_every=3,
                          log_every=1, seed=3, device="cpu")
     return dataclasses.replace(base, **changes)
 
@@ -54,5 +54,5 @@ def tiny_run(normalizer: Normalizer, multitask: bool = True, seed: int = 0, **mo
     with torch.no_grad():
         for p in model.parameters():
             p.add_(0.05 * torch.randn_like(p))
-    return Run(model=model.eval(), diffusion=diffusion, normalizer=normalizer, config=T.TrainConfig(model=cfg),
+    return Run(model=model.eval(), diffusion=diffusion, normalizer=normalizer, config=recipe.TrainConfig(model=cfg),
                step=0, history={}, data_hash="tiny", path=None)

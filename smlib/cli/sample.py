@@ -24,7 +24,7 @@ from smlib.runs import Run, load_run
 from smlib.sampling import generate, save_samples, write_outputs
 from smlib.xia import CONTENTS, STYLES, grid_labels, parse_labels
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["add_arguments", "run", "Clips"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
