@@ -36,7 +36,7 @@ from smlib.evaluate import denoising_error, jsonable  # noqa: E402
 from smlib.files import atomic_write_json  # noqa: E402
 from smlib.models import Denoiser, Discriminator  # noqa: E402
 from smlib.runs import load_checkpoint, load_run  # noqa: E402
-from smlib.train import diffused_channels, discriminator_input, hard_contacts  # noqa: E402
+from smlib.train import discriminator_input, hard_contacts  # noqa: E402
 
 ERROR_TIMESTEPS = (0, 5, 10, 25, 50, 100, 150, 200, 300, 400, 500, 700, 850, 999)
 D_TIMESTEPS = (0, 25, 100, 250, 500, 750, 999)
@@ -62,7 +62,7 @@ def discriminator_scores(run_dir: Path, data, timesteps=D_TIMESTEPS, seed: int =
 
     def judge(split: str, t: int | None) -> float:
         dataset = data.dataset(split)
-        x0, root = diffused_channels(run.normalizer, dataset.x, multitask)
+        x0, root = run.normalizer.diffused_channels(dataset.x, multitask)
         style, content = dataset.styles, dataset.contents
         clip = run.config.clip_x0
         if t is None:  # the real clips, as D saw them
@@ -73,7 +73,7 @@ def discriminator_scores(run_dir: Path, data, timesteps=D_TIMESTEPS, seed: int =
         out = online(x_t, t_batch, style, content)
         x0_hat = run.diffusion.convert(out[online.prediction], x_t, t_batch, online.prediction, "x0")
         if multitask:
-            root = run.normalizer.head_root(out["root"], out.get("root_velocity"), model_cfg.root_frame)
+            root = run.normalizer.root_from_head(out["root"], out.get("root_velocity"), model_cfg.root_frame)
         contacts = hard_contacts(out["contacts"]) if multitask else None
         return float(disc(*discriminator_input(x0_hat, root, contacts, clip, multitask), style, content).mean())
 

@@ -57,7 +57,7 @@ from smlib.runs import CHECKPOINT_NAME, load_checkpoint, load_run, read_history
 from smlib.train import train
 
 __all__ = [
-    "Variant", "VARIANTS", "REFERENCE", "Budget", "BUDGETS", "named_budget", "resolve_budget", "variant_config",
+    "Variant", "VARIANTS", "REFERENCE", "Budget", "BUDGETS", "budget_by_name", "effective_budget", "variant_config",
     "ratio_interval", "shared_classifiers", "MOTION_METRICS", "RUN_COLUMNS", "SUMMARY_COLUMNS", "AblationResult",
     "summarise", "write_csv", "read_csv", "run_ablation", "format_table", "compare_with_paper", "plot_ablation",
 ]
@@ -135,16 +135,16 @@ def _named(table: dict[str, Any], value: Any, entry_type: type, kind: str) -> An
     return table[value]
 
 
-def named_budget(preset: str | Budget) -> Budget:
+def budget_by_name(preset: str | Budget) -> Budget:
     """The ``Budget`` called ``preset`` (a ``Budget`` is returned as it is)."""
     return _named(BUDGETS, preset, Budget, "preset")
 
 
-def resolve_budget(preset: str | Budget) -> Budget:
-    """``named_budget(preset)``, except that in fast mode (``SMLIB_FAST=1``) every preset NAME
+def effective_budget(preset: str | Budget) -> Budget:
+    """``budget_by_name(preset)``, except that in fast mode (``SMLIB_FAST=1``) every preset NAME
     gives ``quick``; a ``Budget`` object is used as it is. ``run_ablation`` takes its budget as
     given: a caller that follows fast mode (``smlib ablate``) resolves the name with this first."""
-    budget = named_budget(preset)
+    budget = budget_by_name(preset)
     return BUDGETS["quick"] if fast_mode() and not isinstance(preset, Budget) else budget
 
 
@@ -156,7 +156,7 @@ def variant_config(variant: str | Variant, budget: str | Budget = "cpu", seed: i
     it to compare the result with a saved run's config.
     """
     variant = _variant(variant)
-    budget = named_budget(budget)
+    budget = budget_by_name(budget)
     cfg = apply_variant(TrainConfig.preset(budget.train_preset), variant.name)
     steps = max_steps or budget.max_steps or cfg.max_steps
     changes: dict[str, Any] = dict(seed=seed, max_steps=steps, device=budget.device,
@@ -430,12 +430,12 @@ def run_ablation(preset: str | Budget, data: PreparedData | str | os.PathLike, o
     """Train and evaluate every ``variant`` x ``seed`` the same way; write the tables and chart.
 
     ``preset``: ``quick`` | ``cpu`` | ``gpu`` (``BUDGETS``) or a ``Budget`` (fast mode's is
-    ``resolve_budget(preset)``).
+    ``effective_budget(preset)``).
     ``max_steps`` / ``n_samples`` override the budget's for every variant alike. Runs live in
     ``out_dir/runs/<variant>-s<seed>/``; finished ones are skipped and interrupted ones resume.
     The results go to ``results_dir`` (default ``out_dir/results``).
     """
-    budget = named_budget(preset)
+    budget = budget_by_name(preset)
     names = [_variant(v).name for v in ([variants] if isinstance(variants, str) else variants)]
     if not names or not seeds:
         raise SmlibError("run_ablation needs at least one variant and one seed")

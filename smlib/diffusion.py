@@ -295,7 +295,9 @@ class Diffusion:
             return table[t]
         return table[t.to(like.device)].reshape(-1, *([1] * (like.dim() - 1)))
 
-    def _ab(self, t: Tensor | int, like: Tensor) -> tuple[Tensor, Tensor]:
+    def signal_noise_scales(self, t: Tensor | int, like: Tensor) -> tuple[Tensor, Tensor]:
+        """``(sqrt(alpha_bar_t), sqrt(1 - alpha_bar_t))``, Eq. 7's scales of ``x0`` and of the noise,
+        shaped to broadcast against ``like`` (``[B, 1, ..., 1]`` for ``t [B]``)."""
         return self.gather("sqrt_alphas_cumprod", t, like), self.gather("sqrt_one_minus_alphas_cumprod", t, like)
 
     # ----------------------------------------------------------------- forward process
@@ -310,25 +312,25 @@ class Diffusion:
             noise = torch.randn(x0.shape, generator=generator, dtype=x0.dtype, device=x0.device)
         elif noise.shape != x0.shape:
             raise SmlibError(f"noise has shape {tuple(noise.shape)}, expected {tuple(x0.shape)} like x0")
-        a, b = self._ab(t, x0)
+        a, b = self.signal_noise_scales(t, x0)
         return a * x0 + b * noise
 
     def predict_x0(self, x_t: Tensor, t: Tensor | int, eps: Tensor) -> Tensor:
         """Eq. 8: ``x0 = (x_t - sqrt(1 - alpha_bar_t) eps) / sqrt(alpha_bar_t)``."""
-        return to_x0_eps("eps", eps, x_t, *self._ab(t, x_t))[0]
+        return to_x0_eps("eps", eps, x_t, *self.signal_noise_scales(t, x_t))[0]
 
     def predict_eps(self, x_t: Tensor, t: Tensor | int, x0: Tensor) -> Tensor:
         """The noise that takes ``x0`` to ``x_t``: ``(x_t - sqrt(alpha_bar_t) x0) / sqrt(1 - alpha_bar_t)``."""
-        return from_x0("eps", x0, x_t, *self._ab(t, x_t))
+        return from_x0("eps", x0, x_t, *self.signal_noise_scales(t, x_t))
 
     def v_target(self, x0: Tensor, t: Tensor | int, eps: Tensor) -> Tensor:
         """The velocity ``v = sqrt(alpha_bar_t) eps - sqrt(1 - alpha_bar_t) x0`` (training target)."""
-        a, b = self._ab(t, x0)
+        a, b = self.signal_noise_scales(t, x0)
         return a * eps - b * x0
 
     def convert(self, prediction: Tensor, x_t: Tensor, t: Tensor | int, source: str, target: str) -> Tensor:
         """Re-express a prediction of kind ``source`` as kind ``target`` (each of ``"eps" | "x0" | "v"``)."""
-        a, b = self._ab(t, x_t)
+        a, b = self.signal_noise_scales(t, x_t)
         x0, eps = to_x0_eps(source, prediction, x_t, a, b)
         if target == "eps":
             return eps
@@ -454,13 +456,19 @@ class Diffusion:
     def _noise_like(self, x: Tensor, generator: torch.Generator | None) -> Tensor:
         return torch.randn(x.shape, generator=generator, dtype=x.dtype, device=x.device)
 
-    def _x0_hat(self, model: Any, kind: str, x: Tensor, t: int, clip_x0: ClipX0,
-                cond: dict) -> tuple[Tensor, dict[str, Any]]:
-        """The model's clean estimate at ``(x, t)`` (clamped) and its ride-along heads."""
+    def _predict(self, model: Any, kind: str, x: Tensor, t: int, cond: dict) -> tuple[Tensor, Tensor, dict[str, Any]]:
+        """One network call at ``(x, t)``: the clean estimate and the noise it implies (``to_x0_eps``,
+        unclamped) and the model's ride-along heads."""
         t_batch = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
         prediction, heads = split_output(model(x, t_batch, **cond), kind, x)
         a, b = math.sqrt(self._alpha_bar[t]), math.sqrt(1 - self._alpha_bar[t])
-        x0_hat = prediction if kind == "x0" else to_x0_eps(kind, prediction, x, a, b)[0]
+        x0_hat, eps_hat = to_x0_eps(kind, prediction, x, a, b)
+        return x0_hat, eps_hat, heads
+
+    def _x0_hat(self, model: Any, kind: str, x: Tensor, t: int, clip_x0: ClipX0,
+                cond: dict) -> tuple[Tensor, dict[str, Any]]:
+        """The model's clean estimate at ``(x, t)`` (clamped) and its ride-along heads."""
+        x0_hat, _, heads = self._predict(model, kind, x, t, cond)
         return clamp_x0(x0_hat, clip_x0), heads
 
     @torch.no_grad()
@@ -483,20 +491,33 @@ class Diffusion:
                    callback: Callback | None, cond: dict, inpaint: Inpainting | None = None) -> SampleResult:
         if variance not in ("beta", "posterior"):
             raise SmlibError(f"variance must be 'beta' or 'posterior', got {variance!r}")
+
+        def step(x_t: Tensor, t: int, s: int | None, x0_hat: Tensor, noise: Tensor | None) -> Tensor:
+            return self.ddpm_step(x_t, t, x0_hat, noise, variance)
+
+        return self._sample_loop(model, x, list(range(start, -1, -1)), step, True, clip_x0, generator, progress,
+                                 callback, cond, inpaint, "DDPM")
+
+    def _sample_loop(self, model, x: Tensor, grid: list[int], step: Callable[..., Tensor], noisy: bool,
+                     clip_x0: ClipX0, generator, progress: bool, callback: Callback | None, cond: dict,
+                     inpaint: Inpainting | None, desc: str) -> SampleResult:
+        """The loop of every sampler: at each grid point ``t`` (then ``s``, the next one; None at the
+        clean end) the model's ``x0_hat`` at ``x_t``, then ``step(x_t, t, s, x0_hat, noise)`` gives
+        ``x_s`` (fresh noise when ``noisy`` and ``s`` is not None), then the known part is held.
+        With ``inpaint.resample`` each step is redone after noising its result back up to ``t``."""
         kind, clip_x0 = prediction_kind(model), check_clip_x0(clip_x0)
         if inpaint is not None:
             inpaint.check(x)
-        grid = list(range(start, -1, -1))
         heads: dict[str, Any] = {}
-        for t in tqdm(grid, desc="DDPM", disable=not progress, leave=False):
+        for i in tqdm(range(len(grid)), desc=desc, disable=not progress, leave=False):
+            t, s = grid[i], (grid[i + 1] if i + 1 < len(grid) else None)
             x_t = x
-            for repeat in range(1 + (inpaint.resample if inpaint is not None and t > 0 else 0)):
-                if repeat:  # RePaint: noise the result back up one level and redo the step
-                    x_t = self._renoise(x, t - 1, t, generator)
+            for repeat in range(1 + (inpaint.resample if inpaint is not None and s is not None else 0)):
+                if repeat:  # RePaint: noise the result back up to level t and redo the step
+                    x_t = self._renoise(x, s, t, generator)
                 x0_hat, heads = self._x0_hat(model, kind, x_t, t, clip_x0, cond)
-                noise = self._noise_like(x_t, generator) if t > 0 else None
-                x = self._hold_known(self.ddpm_step(x_t, t, x0_hat, noise, variance), t - 1 if t else None,
-                                     inpaint, generator)
+                noise = self._noise_like(x_t, generator) if noisy and s is not None else None
+                x = self._hold_known(step(x_t, t, s, x0_hat, noise), s, inpaint, generator)
             if callback is not None:
                 callback(t, x, x0_hat)
         return SampleResult(x, heads, grid)
@@ -528,22 +549,12 @@ class Diffusion:
                    inpaint: Inpainting | None = None) -> SampleResult:
         if eta < 0:
             raise SmlibError(f"eta must be >= 0, got {eta}")
-        kind, clip_x0 = prediction_kind(model), check_clip_x0(clip_x0)
-        if inpaint is not None:
-            inpaint.check(x)
-        heads: dict[str, Any] = {}
-        for i in tqdm(range(len(grid)), desc="DDIM", disable=not progress, leave=False):
-            t, t_next = grid[i], (grid[i + 1] if i + 1 < len(grid) else None)
-            x_t = x
-            for repeat in range(1 + (inpaint.resample if inpaint is not None and t_next is not None else 0)):
-                if repeat:  # RePaint: noise the result back up to level t and redo the step
-                    x_t = self._renoise(x, t_next, t, generator)
-                x0_hat, heads = self._x0_hat(model, kind, x_t, t, clip_x0, cond)
-                noise = self._noise_like(x_t, generator) if eta > 0 and t_next is not None else None
-                x = self._hold_known(self.ddim_step(x_t, t, t_next, x0_hat, eta, noise), t_next, inpaint, generator)
-            if callback is not None:
-                callback(t, x, x0_hat)
-        return SampleResult(x, heads, list(grid))
+
+        def step(x_t: Tensor, t: int, s: int | None, x0_hat: Tensor, noise: Tensor | None) -> Tensor:
+            return self.ddim_step(x_t, t, s, x0_hat, eta, noise)
+
+        return self._sample_loop(model, x, list(grid), step, eta > 0, clip_x0, generator, progress, callback, cond,
+                                 inpaint, "DDIM")
 
     @torch.no_grad()
     def ddim_invert(self, model: Any, x0: Tensor, sampling_steps: int = 50, *,
@@ -562,12 +573,10 @@ class Diffusion:
         kind = prediction_kind(model)
         x_s, alpha_bar_s = x0, 1.0
         for t in tqdm(grid[::-1], desc="DDIM inversion", disable=not progress, leave=False):
-            t_batch = torch.full((x_s.shape[0],), t, dtype=torch.long, device=x_s.device)
             a, b = math.sqrt(self._alpha_bar[t]), math.sqrt(1 - self._alpha_bar[t])
             x_t = x_s
             for _ in range(1 + refine):
-                prediction, _ = split_output(model(x_t, t_batch, **cond), kind, x_t)
-                eps_hat = to_x0_eps(kind, prediction, x_t, a, b)[1]
+                eps_hat = self._predict(model, kind, x_t, t, cond)[1]
                 x0_hat = (x_s - math.sqrt(1 - alpha_bar_s) * eps_hat) / math.sqrt(alpha_bar_s)  # Eq. 8 at x_s
                 x_t = a * x0_hat + b * eps_hat
             x_s, alpha_bar_s = x_t, self._alpha_bar[t]

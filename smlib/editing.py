@@ -42,7 +42,7 @@ from smlib.diffusion import (
 )
 from smlib.errors import DataError, SmlibError
 from smlib.layout import CONTACT_CHANNELS, GROUND_CHANNELS, N_FEATURES, N_ROTATION, ROOT_CHANNELS, YAW_CHANNEL
-from smlib.normalize import _wrap_angle
+from smlib.normalize import wrap_angle
 from smlib.postprocess import place_on_floor
 from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run
@@ -195,7 +195,7 @@ class RootGuidance(nn.Module):
         return {key: value.detach() for key, value in out.items()} | {"x0": out["x0"].detach() - self.scale * gradient}
 
 
-def _model(run: Run, guidance: float, target: Tensor | None, root_guidance: float) -> nn.Module:
+def _guided_model(run: Run, guidance: float, target: Tensor | None, root_guidance: float) -> nn.Module:
     """The denoiser wrapped in classifier-free guidance and/or root guidance, as asked."""
     model: nn.Module = run.model
     if guidance:
@@ -350,7 +350,7 @@ def transfer(run: Run, clip: Any, style: Any, t0: float = 0.5, *, method: str = 
             known[..., :held] = previous[..., start - starts[k - 1][0]:]
             inpaint = Inpainting(known, _frame_mask(stop - start, held, 0, known))
         window_target = None if target is None else target[..., start:stop - 1]
-        model = _model(run, guidance, window_target, root_guidance)
+        model = _guided_model(run, guidance, window_target, root_guidance)
         result = style_transfer(run.diffusion, model, x0[..., frames], t0, sampler="ddim",
                                 sampling_steps=sampling_steps, source=source, noise=noise[..., frames],
                                 inpaint=inpaint, generator=generator, clip_x0=clip_x0, **cond)
@@ -430,7 +430,7 @@ def path_root(path: np.ndarray, height: float) -> np.ndarray:
     """
     x, z = path[:, 0], path[:, 1]
     if path.shape[1] == 3:
-        yaw = _wrap_angle(path[:, 2])
+        yaw = wrap_angle(path[:, 2])
     else:
         dx, dz = np.gradient(x), np.gradient(z)
         moving = np.hypot(dx, dz) > 1e-3
@@ -445,7 +445,7 @@ def path_root(path: np.ndarray, height: float) -> np.ndarray:
         from scipy.ndimage import gaussian_filter1d
 
         unwrapped = gaussian_filter1d(np.unwrap(angle), 2.0, mode="nearest")
-        yaw = _wrap_angle(unwrapped)
+        yaw = wrap_angle(unwrapped)
     return np.stack([x, np.full_like(x, height), z, yaw], axis=1)
 
 
@@ -471,7 +471,7 @@ def follow_path(run: Run, path: Any, style: Any = "neutral", content: Any = "wal
     root = np.repeat(path_root(values, height)[None], n, 0)
     device = run.device
     x_T = torch.randn((n, run.n_diffused, len(values)), generator=torch.Generator().manual_seed(int(seed))).to(device)
-    model = _model(run, guidance, path_steps(run, root), root_guidance)
+    model = _guided_model(run, guidance, path_steps(run, root), root_guidance)
     result = run.diffusion.ddim_sample(model, x_T=x_T, sampling_steps=sampling_steps, clip_x0=clip_x0,
                                        final_timestep=final_timestep,
                                        style=torch.full((n,), style_id, device=device),
@@ -532,7 +532,7 @@ def smooth_root_joins(root: np.ndarray, frame_mask: Any, span: int = JOIN_SPAN) 
     unwrapped[..., 3] = np.unwrap(unwrapped[..., 3], axis=-1)
     smooth = smooth_joins(torch.from_numpy(unwrapped.transpose(0, 2, 1)), torch.as_tensor(frame_mask), span)
     out = smooth.numpy().transpose(0, 2, 1)
-    out[..., 3] = _wrap_angle(out[..., 3])
+    out[..., 3] = wrap_angle(out[..., 3])
     return out
 
 
@@ -560,19 +560,19 @@ def _join_roots(generated: np.ndarray, source: np.ndarray, keep_start: int, keep
     T = out.shape[1]
     a, b = keep_start - 1, T - keep_end  # the last kept frame before the gap, the first after it
     steps = np.diff(out, axis=1)
-    steps[..., 3] = _wrap_angle(steps[..., 3])
-    turn = _wrap_angle(source[a, 3] - out[:, a, 3])  # [B]: the generated facing onto the source's
+    steps[..., 3] = wrap_angle(steps[..., 3])
+    turn = wrap_angle(source[a, 3] - out[:, a, 3])  # [B]: the generated facing onto the source's
     steps[..., [0, 2]] = _turn_ground(steps[..., [0, 2]], turn)
     gap = np.cumsum(steps[:, a:b], axis=1)  # [B, b - a, 4] displacement from frame a
     start = source[None, a]
     if keep_end:
         end = source[None, b]
         miss = end - (start + gap[:, -1])
-        miss[..., 3] = _wrap_angle(miss[..., 3])
+        miss[..., 3] = wrap_angle(miss[..., 3])
         u = np.arange(1, b - a + 1) / (b - a)
         gap = gap + miss[:, None] * (u * u * (3 - 2 * u))[None, :, None]
     out[:, a + 1 : b + 1] = start[:, None] + gap
-    out[..., 3] = _wrap_angle(out[..., 3])
+    out[..., 3] = wrap_angle(out[..., 3])
     out[:, : keep_start] = source[None, :keep_start]
     if keep_end:
         out[:, T - keep_end:] = source[None, T - keep_end:]
@@ -607,7 +607,7 @@ def inbetween(run: Run, clip: Any, keep_start: int, keep_end: int, style: Any = 
     known = x0.expand(n, -1, -1).contiguous()
     inpaint = Inpainting(known, _frame_mask(T, keep_start, keep_end, known), resample)
     x_T = torch.randn(known.shape, generator=torch.Generator().manual_seed(int(seed))).to(device)
-    model = _model(run, guidance, None, 0.0)
+    model = _guided_model(run, guidance, None, 0.0)
     generator = torch.Generator(device=device).manual_seed(int(seed) + 1)
     result = run.diffusion.ddim_sample(model, x_T=x_T, sampling_steps=sampling_steps, clip_x0=clip_x0,
                                        inpaint=inpaint, generator=generator, final_timestep=final_timestep,
@@ -724,13 +724,13 @@ def _continue_root(pieces: list[np.ndarray], raw: np.ndarray, overlap: int) -> n
     """``raw``'s root moved and turned so its last overlap frame lands on the clip so far's last frame."""
     so_far = np.concatenate(pieces, axis=1)
     anchor, start = root_of(so_far)[:, -1], root_of(raw)[:, overlap - 1]
-    turn = _wrap_angle(anchor[:, 3] - start[:, 3])  # [n]
+    turn = wrap_angle(anchor[:, 3] - start[:, 3])  # [n]
     out = np.array(raw)
     root = root_of(out).copy()
     # turning the facing by `turn` turns the path's world vectors the same way
     ground = _turn_ground(root[..., [0, 2]] - start[:, None, [0, 2]], turn)
     root[..., 0], root[..., 2] = ground[..., 0] + anchor[:, None, 0], ground[..., 1] + anchor[:, None, 2]
     root[..., 1] += anchor[:, None, 1] - start[:, None, 1]
-    root[..., 3] = _wrap_angle(root[..., 3] + turn[:, None])
+    root[..., 3] = wrap_angle(root[..., 3] + turn[:, None])
     out[..., ROOT_CHANNELS] = root
     return out

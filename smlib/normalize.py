@@ -17,9 +17,9 @@ import numpy as np
 import torch
 
 from smlib.errors import DataError
-from smlib.layout import N_MOTION, N_ROTATION
+from smlib.layout import N_MOTION, N_ROTATION, to_diffused
 
-__all__ = ["DEFAULT_STD_FLOOR", "REFERENCE_STD_FLOOR", "Array", "ROOT_FRAMES", "root_steps", "Normalizer"]
+__all__ = ["DEFAULT_STD_FLOOR", "REFERENCE_STD_FLOOR", "Array", "wrap_angle", "ROOT_FRAMES", "root_steps", "Normalizer"]
 
 #: Default floor on the per-channel std, in quaternion units: 0.01 is about 1.1 degrees of
 #: rotation. Measured on the 56-file subset (rotation split, 40 training clips): the 104 moving
@@ -45,7 +45,7 @@ def _concat(parts: list[Array], axis: int) -> Array:
     return np.concatenate(parts, axis=axis)
 
 
-def _wrap_angle(a: Array) -> Array:
+def wrap_angle(a: Array) -> Array:
     """Angles wrapped to (-pi, pi] (numpy or torch)."""
     return np.pi - (np.pi - a) % (2 * np.pi)
 
@@ -92,7 +92,7 @@ def root_steps(raw: torch.Tensor, frame: str = "world") -> torch.Tensor:
     if frame not in ROOT_FRAMES:
         raise DataError(f"root frame {frame!r}; expected one of {', '.join(ROOT_FRAMES)}")
     steps = raw.diff(dim=-1)
-    turn = _wrap_angle(steps[:, 3:])
+    turn = wrap_angle(steps[:, 3:])
     position = steps[:, :3] if frame == "world" else _to_local(steps[:, :3], raw[:, 3:, :-1])
     return torch.cat([position, turn], dim=1)
 
@@ -160,6 +160,12 @@ class Normalizer:
         """Normalised ``[B, 128, T]`` -> (active rotations ``[B, C, T]``, root ``[B, 4, T]``)."""
         return x[..., self.active, :], x[..., N_ROTATION:N_MOTION, :]
 
+    def diffused_channels(self, x: torch.Tensor, multitask: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised ``x [B, 128, T]`` -> (``x0 [B, D, T]``, what the diffusion acts on
+        (``layout.to_diffused`` of ``split``), and the clean root ``[B, 4, T]``)."""
+        rot, root = self.split(x)
+        return to_diffused(rot, root, multitask), root
+
     def merge(
         self, rot: Array, root: Array, contacts: Array | None = None, contact_threshold: float = 0.0
     ) -> Array:
@@ -225,7 +231,7 @@ class Normalizer:
         steps = root_steps(self.root_raw(root), frame)
         return steps / self._step_std(steps, frame)
 
-    def head_root(self, root: torch.Tensor, velocity: torch.Tensor | None, frame: str = "world") -> torch.Tensor:
+    def root_from_head(self, root: torch.Tensor, velocity: torch.Tensor | None, frame: str = "world") -> torch.Tensor:
         """The normalised root ``[B, 4, T]`` a root head gives: its steps ``velocity`` integrated
         (``integrate_root``) when it predicts them, else its per-frame output ``root`` as it is."""
         return root if velocity is None else self.integrate_root(root, velocity, frame)
@@ -249,7 +255,7 @@ class Normalizer:
             steps = torch.cat([_to_world(steps[:, :3], yaw[..., :-1]), steps[:, 3:]], dim=1)
         path = torch.cat([torch.zeros_like(steps[:, :3, :1]), steps[:, :3].cumsum(dim=-1)], dim=-1)
         path = path + (raw[:, :3] - path).mean(dim=-1, keepdim=True)
-        return self.root_normalized(torch.cat([path, _wrap_angle(yaw)], dim=1))
+        return self.root_normalized(torch.cat([path, wrap_angle(yaw)], dim=1))
 
     def to_dict(self) -> dict[str, np.ndarray]:
         """Plain arrays, as stored in checkpoints and the prepared ``.npz``."""

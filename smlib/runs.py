@@ -29,7 +29,7 @@ from smlib.config import package_dir
 from smlib.diffusion import Diffusion, SampleResult
 from smlib.errors import CheckpointError, SmlibError
 from smlib.files import atomic_write, to_numpy
-from smlib.layout import N_MOTION, from_diffused, n_diffused, to_diffused
+from smlib.layout import N_MOTION, from_diffused, n_diffused
 from smlib.models import Denoiser
 from smlib.normalize import Normalizer
 from smlib.recipe import TrainConfig
@@ -183,37 +183,27 @@ class Run:
         if self.quaternion_signs == "continuous":
             raw = continuous_quaternion_signs(raw[..., :N_MOTION])
         x = self.normalizer.normalize(torch.as_tensor(raw[..., :N_MOTION].transpose(0, 2, 1).copy()))
-        rot, root = self.normalizer.split(x)
-        return to_diffused(rot, root, self.multitask).float().to(self.device), root.float().to(self.device)
-
-    def features(self, x0: torch.Tensor, root: torch.Tensor | None = None,
-                 contacts: torch.Tensor | None = None, root_velocity: torch.Tensor | None = None
-                 ) -> torch.Tensor:
-        """Raw features ``[B, T, 132]`` of a sample: ``x0 [B, D, T]`` the diffused channels, and
-        for a multi-task model its ``root [B,4,T]`` and ``contacts [B,4,T]`` (logits) heads, and
-        ``root_velocity [B,4,T-1]`` if it has one (the root is then ``Normalizer.integrate_root``).
-        A model without heads carries the root in ``x0`` (no contacts: 0)."""
-        rot, diffused_root = from_diffused(x0, self.multitask)
-        if diffused_root is not None:
-            root = diffused_root
-        elif root is None:
-            raise SmlibError("a multi-task model's root comes from its root head: pass root=")
-        else:
-            root = self.normalizer.head_root(root, root_velocity, self.config.model.root_frame)
-        return self.normalizer.merge(rot, root, contacts)
+        x0, root = self.normalizer.diffused_channels(x, self.multitask)
+        return x0.float().to(self.device), root.float().to(self.device)
 
     def decode(self, result: SampleResult) -> np.ndarray:
         """Raw features ``[B, T, 132]`` (numpy float64) of a sampler's result.
 
-        The root comes from the heads (or the diffused channels); an edit that keeps a given path
-        puts it in afterwards (``editing.with_root``). Contacts are the contact head's logits > 0.
+        ``result.x0 [B, D, T]`` holds the diffused channels; a multi-task model's ``root [B,4,T]``
+        and ``contacts [B,4,T]`` (logits) heads are in ``result.heads``, with ``root_velocity
+        [B,4,T-1]`` if it has one (the root is then ``Normalizer.integrate_root``). A model without
+        heads carries the root in ``x0`` (no contacts: 0). An edit that keeps a given path puts it
+        in afterwards (``editing.with_root``). Contacts are the contact head's logits > 0.
         """
         heads = {key: value.double() if isinstance(value, torch.Tensor) else value
                  for key, value in result.heads.items()}
-        features = self.features(result.x0.double(), heads.get("root"), heads.get("contacts"),
-                                 heads.get("root_velocity"))
-        return features.cpu().numpy()
-
+        rot, root = from_diffused(result.x0.double(), self.multitask)
+        if root is None:
+            if heads.get("root") is None:
+                raise SmlibError("a multi-task model's root comes from its root head: the result has no 'root'")
+            root = self.normalizer.root_from_head(heads["root"], heads.get("root_velocity"),
+                                                  self.config.model.root_frame)
+        return self.normalizer.merge(rot, root, heads.get("contacts")).cpu().numpy()
 
 def load_run(path: str | os.PathLike | None = None, device: str | torch.device = "cpu") -> Run:
     """Load ``RUN_DIR`` or ``RUN_DIR/checkpoint.pt`` (default: the pretrained model,

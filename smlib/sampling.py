@@ -3,7 +3,7 @@
 - ``generate(run, styles, contents, n)``: ``n`` clips for every (style, content) pair, all in
   one batch (the 8 x 6 grid is a single sampler call), returned as raw features ``[N, T, 132]``
   in style-major order (see ``grid_labels``).
-- ``transfer(run, clip, style)``: re-style a real clip, by SDEdit (noise to ``t0``, denoise under
+- ``editing.transfer(run, clip, style)``: re-style a real clip, by SDEdit (noise to ``t0``, denoise under
   the new label; Meng et al. 2021) or by DDIM inversion (invert under the clip's own labels,
   regenerate under the new ones; Song et al. 2020). The paper (section 3.1) poses synthesis and
   transfer as one problem but gives no transfer procedure; these are the two standard ones.
@@ -35,16 +35,10 @@ from smlib.runs import Run
 from smlib.xia import CONTENTS, STYLES, Labels, grid_labels, parse_labels
 
 __all__ = [
-    "decode", "generate", "StyleMixture", "style_vector", "interpolate_styles", "slerp", "encode", "invert",
-    "save_samples", "write_outputs",
+    "generate", "StyleMixture", "style_vector", "interpolate_styles", "slerp", "invert", "save_samples",
+    "write_outputs",
 ]
 
-
-
-# ----------------------------------------------------------------------------------- decoding
-def decode(run: Run, result: SampleResult) -> np.ndarray:
-    """Raw features ``[B, T, 132]`` of a sampler's result: ``run.decode(result)``."""
-    return run.decode(result)
 
 
 def _guided(run: Run, guidance: float, content_guidance: float, model: Any = None) -> Any:
@@ -118,7 +112,7 @@ def generate(
     extra = dict(final_timestep=final_timestep) if sampler == "ddim" else {}
     result = _run_sampler(run, guided, sampler, sampling_steps, x_T=noise.to(device), generator=step_noise,
                           clip_x0=clip_x0, progress=progress, **extra, **cond)
-    return place_on_floor(decode(run, result)) if floor else decode(run, result)
+    return place_on_floor(run.decode(result)) if floor else run.decode(result)
 
 
 class StyleMixture(torch.nn.Module):
@@ -177,11 +171,6 @@ def slerp(a: torch.Tensor, b: torch.Tensor, weight: float) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------------- transfer
-def encode(run: Run, features: np.ndarray) -> torch.Tensor:
-    """Normalised diffused channels ``[1, D, T]`` of raw features ``[T, 132]``: ``run.encode(features)[0]``."""
-    return run.encode(features)[0]
-
-
 def invert(run: Run, clip: Any, sampling_steps: int = 50, *, style: str | int | None = None,
            content: str | int | None = None) -> torch.Tensor:
     """The DDIM latent ``x_T [1, D, T]`` of a real clip under its own labels (``ddim_sample(x_T=...)`` rebuilds it)."""
@@ -191,7 +180,7 @@ def invert(run: Run, clip: Any, sampling_steps: int = 50, *, style: str | int | 
     if style_id is None or content_id is None:
         raise SmlibError("the clip's labels are unknown: pass style= and content= (e.g. 'neutral', 'walk')")
     device = run.device
-    return run.diffusion.ddim_invert(run.model, encode(run, features), sampling_steps,
+    return run.diffusion.ddim_invert(run.model, run.encode(features)[0], sampling_steps,
                                      style=torch.tensor([style_id], device=device),
                                      content=torch.tensor([content_id], device=device))
 

@@ -16,6 +16,8 @@ from torch import Tensor
 from smlib.diffusion import PREDICTIONS, Diffusion, from_x0
 from smlib.errors import SmlibError
 
+__all__ = ["GaussianMixtureDenoiser"]
+
 
 class GaussianMixtureDenoiser:
     """The exact denoiser for data from a Gaussian mixture with diagonal covariances.
@@ -72,7 +74,7 @@ class GaussianMixtureDenoiser:
         if x_t.dim() != 2 or x_t.shape[1] != self.means.shape[1]:
             raise SmlibError(f"x_t must be [B, {self.means.shape[1]}], got {tuple(x_t.shape)}")
         x = x_t.detach().to(torch.float64).cpu()
-        a, b = (c.reshape(-1, 1, 1) for c in self.diffusion._ab(t, x[:, :1]))
+        a, b = (c.reshape(-1, 1, 1) for c in self.diffusion.signal_noise_scales(t, x[:, :1]))
         var = a**2 * self.stds**2 + b**2                                  # [B, K, D]
         diff = x[:, None, :] - a * self.means                             # [B, K, D]
         log_like = -0.5 * (diff**2 / var + torch.log(2 * math.pi * var)).sum(-1)
@@ -82,7 +84,7 @@ class GaussianMixtureDenoiser:
 
     def __call__(self, x_t: Tensor, t: Tensor, style: Tensor | None = None, content: Tensor | None = None) -> Tensor:
         x0 = self.posterior_mean(x_t, t, style, content)
-        return from_x0(self.prediction, x0, x_t, *self.diffusion._ab(t, x_t))
+        return from_x0(self.prediction, x0, x_t, *self.diffusion.signal_noise_scales(t, x_t))
 
     def sample(self, n: int, generator: torch.Generator | None = None, style: Tensor | None = None,
                content: Tensor | None = None) -> Tensor:

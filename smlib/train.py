@@ -55,7 +55,7 @@ from smlib.diffusion import Diffusion, drop_labels
 from smlib.features import foot_positions
 from smlib.errors import CheckpointError, DataError, SmlibError, TrainingError
 from smlib.files import atomic_write_json, atomic_write_text, to_storable
-from smlib.layout import n_diffused, to_diffused
+from smlib.layout import n_diffused
 from smlib.models import Denoiser, Discriminator, ModelConfig
 from smlib.normalize import Normalizer
 from smlib.skeleton import FOOT_JOINTS
@@ -66,8 +66,8 @@ from smlib.runs import (
 )
 
 __all__ = [
-    "active_terms", "EpochBatches", "diffused_channels", "EMA", "hard_contacts", "discriminator_input",
-    "loss_terms", "label_counts", "train", "apply_overrides",
+    "active_terms", "EpochBatches", "EMA", "hard_contacts", "discriminator_input", "loss_terms", "label_counts",
+    "train", "apply_overrides",
 ]
 
 
@@ -130,14 +130,6 @@ def _training_tensors(data: PreparedData, cfg: TrainConfig | None = None) -> dic
         dataset = data.dataset("train")
     return {"x": dataset.x, "contacts": dataset.contacts, "style": dataset.styles,
             "content": dataset.contents}
-
-
-def diffused_channels(normalizer: Normalizer, x: torch.Tensor, multitask: bool
-                      ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(x0 [B,D,T], root [B,4,T])`` from normalised ``x [B,128,T]``: what the diffusion acts on
-    (``layout.to_diffused``) and the clean root."""
-    rot, root = normalizer.split(x)
-    return to_diffused(rot, root, multitask), root
 
 
 # ----------------------------------------------------------------------------- EMA
@@ -228,7 +220,7 @@ def loss_terms(parts: _Parts, batch: dict[str, torch.Tensor], generator: torch.G
     cfg, core = parts.cfg, parts.core
     names = cfg.active_terms()
     multitask = core.cfg.multitask
-    x0, root = diffused_channels(parts.normalizer, batch["x"], multitask)  # [B,D,T], [B,4,T]
+    x0, root = parts.normalizer.diffused_channels(batch["x"], multitask)  # [B,D,T], [B,4,T]
     contacts, style, content = batch["contacts"], batch["style"], batch["content"]
     t = parts.diffusion.sample_timesteps(len(x0), generator=generator,
                                          antithetic=cfg.timestep_sampling == "antithetic")
@@ -261,7 +253,7 @@ def loss_terms(parts: _Parts, batch: dict[str, torch.Tensor], generator: torch.G
     if "velocity" in names or "acceleration" in names:
         physical, reference = x0_hat, (x0 if cfg.losses.physical_target == "data" else None)
         if cfg.physical_weighting != "none":
-            a, b = parts.diffusion._ab(t, x0_hat)
+            a, b = parts.diffusion.signal_noise_scales(t, x0_hat)
             scale = a if cfg.physical_weighting == "alpha_bar" else a / b
             physical, reference = scale * x0_hat, None if reference is None else scale * reference
         if "velocity" in names:
@@ -270,7 +262,7 @@ def loss_terms(parts: _Parts, batch: dict[str, torch.Tensor], generator: torch.G
             terms["acceleration"] = losses.acceleration_loss(physical, reference)
     decoded_root = None
     if multitask and ("foot_skate" in names or "adversarial" in names):
-        decoded_root = parts.normalizer.head_root(out["root"], out.get("root_velocity"), core.cfg.root_frame)
+        decoded_root = parts.normalizer.root_from_head(out["root"], out.get("root_velocity"), core.cfg.root_frame)
     if "foot_skate" in names:  # the estimate's legs against the clip's contacts (decision D10)
         legs = parts.normalizer.joint_rotations(x0_hat, max(FOOT_JOINTS) + 1)  # [B, T, 11, 4]
         feet = foot_positions(legs, parts.normalizer.root_raw(decoded_root).transpose(1, 2))

@@ -93,11 +93,11 @@ def test_variant_config_follows_the_budget_and_seed():
 
 def test_budgets_fast_mode_and_bad_names(monkeypatch):
     monkeypatch.setenv("SMLIB_FAST", "1")
-    assert A.resolve_budget("gpu").name == "quick"
+    assert A.effective_budget("gpu").name == "quick"
     monkeypatch.setenv("SMLIB_FAST", "0")
-    assert A.resolve_budget("gpu").name == "gpu" and A.resolve_budget("cpu").max_steps == 3000
+    assert A.effective_budget("gpu").name == "gpu" and A.effective_budget("cpu").max_steps == 3000
     with pytest.raises(SmlibError, match="valid presets: quick, cpu, gpu"):
-        A.resolve_budget("laptop")
+        A.effective_budget("laptop")
     with pytest.raises(SmlibError, match="valid variants: full, no_foot"):
         A.variant_config("no_heads", "cpu")
     paper = {v.name: v.paper_fid for v in A.VARIANTS.values()}

@@ -90,7 +90,7 @@ def test_normalizer_dict_round_trip(windows):
 def test_root_velocity_integrates_back_to_the_root(windows):
     """Steps of a true root, integrated and placed by that root, give the root again (yaw wrap too)."""
     wrapped = windows.copy()
-    wrapped[..., 127] = N._wrap_angle(wrapped[:, :1, 127] + np.linspace(0, 9, wrapped.shape[1]))  # crosses +-pi
+    wrapped[..., 127] = N.wrap_angle(wrapped[:, :1, 127] + np.linspace(0, 9, wrapped.shape[1]))  # crosses +-pi
     norm = N.Normalizer.fit(wrapped)
     root = torch.from_numpy(norm.normalize(wrapped[..., :128].transpose(0, 2, 1)))[:, 124:]
     steps = norm.root_velocity(root)
@@ -118,7 +118,7 @@ def test_integrate_root_is_smooth_where_the_root_head_is_not():
 def test_local_root_steps_integrate_back_and_do_not_depend_on_the_world_direction(windows):
     """The local steps of a root turned about the vertical are the same; integrating them gives the root."""
     wrapped = windows.copy()
-    wrapped[..., 127] = N._wrap_angle(wrapped[..., 127])
+    wrapped[..., 127] = N.wrap_angle(wrapped[..., 127])
     norm = N.Normalizer.fit(wrapped)
     raw = torch.from_numpy(wrapped[..., 124:128].transpose(0, 2, 1).copy())
     root = norm.root_normalized(raw)
@@ -128,7 +128,7 @@ def test_local_root_steps_integrate_back_and_do_not_depend_on_the_world_directio
     angle = 1.3
     turned[:, 0] = raw[:, 0] * np.cos(angle) + raw[:, 2] * np.sin(angle)
     turned[:, 2] = -raw[:, 0] * np.sin(angle) + raw[:, 2] * np.cos(angle)
-    turned[:, 3] = N._wrap_angle(raw[:, 3] + angle)
+    turned[:, 3] = N.wrap_angle(raw[:, 3] + angle)
     local = N.root_steps(raw, "local")
     assert torch.allclose(N.root_steps(turned, "local"), local, atol=1e-9)
     assert not torch.allclose(N.root_steps(turned, "world"), N.root_steps(raw, "world"), atol=1e-3)

@@ -11,7 +11,8 @@ import torch
 
 from smlib import recipe, runs, train as T
 from smlib.data import PreparedData
-from smlib.errors import CheckpointError
+from smlib.diffusion import SampleResult
+from smlib.errors import CheckpointError, SmlibError
 from tiny import states_equal, subset, tiny_config
 
 
@@ -31,9 +32,12 @@ def test_load_run_round_trip_and_data_check(xia, small, tmp_path):
     out = run.model(torch.zeros(2, 104, 32), torch.tensor([0, 999]), torch.tensor([0, 8]),
                     torch.tensor([1, 6]))
     assert set(out) == {"eps", "root", "contacts", "root_velocity"}
-    assert run.features(out["eps"], out["root"], out["contacts"]).shape == (2, 32, 132)
-    smooth = run.features(out["eps"], out["root"], out["contacts"], out["root_velocity"])
-    assert smooth.shape == (2, 32, 132) and torch.isfinite(smooth).all()
+    per_frame = {"root": out["root"], "contacts": out["contacts"]}
+    assert run.decode(SampleResult(out["eps"], per_frame, [])).shape == (2, 32, 132)
+    smooth = run.decode(SampleResult(out["eps"], out, []))
+    assert smooth.shape == (2, 32, 132) and np.isfinite(smooth).all()
+    with pytest.raises(SmlibError, match="root head"):
+        run.decode(SampleResult(out["eps"], {}, []))
     runs.check_data(run, small)
     with pytest.raises(CheckpointError, match="hash"):
         runs.check_data(run, dataclasses.replace(small, data_hash="0" * 64))

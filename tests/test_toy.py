@@ -25,7 +25,7 @@ def test_posterior_mean_matches_quadrature(t):
     model = GaussianMixtureDenoiser(diffusion, MEANS, STDS, WEIGHTS)
     x_t = torch.tensor([[-2.5], [-0.3], [0.4], [2.2]], dtype=torch.float64)
     tt = torch.full((4,), t)
-    a, b = (float(v.flatten()[0]) for v in diffusion._ab(tt, x_t))
+    a, b = (float(v.flatten()[0]) for v in diffusion.signal_noise_scales(tt, x_t))
     got = model.posterior_mean(x_t, tt).flatten().tolist()
     want = [_posterior_mean_by_quadrature(float(x), a, b) for x in x_t.flatten()]
     assert got == pytest.approx(want, abs=1e-6)

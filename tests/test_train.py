@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 import torch
 
-from smlib import cli, errors, losses, recipe, runs
+from smlib import cli, losses, recipe, runs
 from smlib import train as T
 from smlib.data import PreparedData
 from smlib.windows import WindowSet
-from smlib.errors import CheckpointError, DataError, SmlibError
+from smlib.diffusion import SampleResult
+from smlib.errors import CheckpointError, DataError, SmlibError, TrainingError
 from smlib.models import Denoiser, ModelConfig
 from tiny import TINY, states_equal, subset, tiny_config
 
@@ -135,7 +136,7 @@ def test_non_finite_loss_stops_with_step_and_term(small, tmp_path, monkeypatch):
         return value * float("nan") if calls["n"] == 5 else value
 
     monkeypatch.setattr(losses, "foot_contact_loss", foot_goes_nan)
-    with pytest.raises(errors.TrainingError, match=r"step 5: non-finite loss term\(s\) foot=nan.*step 3"):
+    with pytest.raises(TrainingError, match=r"step 5: non-finite loss term\(s\) foot=nan.*step 3"):
         T.train(tiny_config(max_steps=8, checkpoint_every=3), small, tmp_path, progress=False)
     assert runs.load_checkpoint(tmp_path)["step"] == 3
     assert not [p for p in tmp_path.iterdir() if ".tmp" in p.name]
@@ -183,7 +184,7 @@ def test_baselines_train_and_diffuse_the_root(small, tmp_path, baseline):
     run = runs.load_run(tmp_path)
     assert run.config.model.n_channels == 104 + 4
     x0 = torch.zeros(2, 108, 32)
-    assert run.features(x0).shape == (2, 32, 132)
+    assert run.decode(SampleResult(x0, {}, [])).shape == (2, 32, 132)
 
 
 def test_bad_checkpoints_and_folders(small, tmp_path):

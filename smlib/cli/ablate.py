@@ -7,7 +7,7 @@ import argparse
 import time
 from pathlib import Path
 
-from smlib.ablation import BUDGETS, VARIANTS, compare_with_paper, resolve_budget, run_ablation
+from smlib.ablation import BUDGETS, VARIANTS, compare_with_paper, effective_budget, run_ablation
 from smlib.config import data_dir
 from smlib.data import load_dataset
 from smlib.xia import ensure_xia
@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     source = args.data if args.data is not None else data_dir()
     if source is None:
         source = ensure_xia()
-    budget = resolve_budget(args.preset)
+    budget = effective_budget(args.preset)
     if budget.name != args.preset:
         print(f"fast mode (SMLIB_FAST=1): using the quick budget instead of {args.preset!r}")
     start = time.perf_counter()
