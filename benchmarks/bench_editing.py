@@ -31,7 +31,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout without installing
 from smlib.classifiers import resolve_classifiers  # noqa: E402
 from smlib.data import load_dataset  # noqa: E402
-from smlib.editing import _turn_ground, follow_path, generate_long, inbetween, root_of, transfer  # noqa: E402
+from smlib.editing import follow_path, generate_long, inbetween, root_of, transfer  # noqa: E402
+from smlib.normalize import turn_ground  # noqa: E402
 from smlib.evaluate import clip_predictions, jsonable  # noqa: E402
 from smlib.features import foot_contacts  # noqa: E402
 from smlib.metrics import FPS, foot_skating, jitter, joint_positions, seam_peaks  # noqa: E402
@@ -56,7 +57,7 @@ def aligned_ground(features: np.ndarray, path: np.ndarray) -> np.ndarray:
     root = root_of(features)
     turn = path[0, 2] - root[0, 3]
     ground = root[:, [0, 2]] - root[:1, [0, 2]]
-    return _turn_ground(ground[None], np.array([turn]))[0] + path[:1, :2]
+    return turn_ground(ground[None], np.array([turn]))[0] + path[:1, :2]
 
 
 def measure_paths(run, data, indices, guidances, seed) -> list[dict]:

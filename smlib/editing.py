@@ -42,7 +42,7 @@ from smlib.diffusion import (
 )
 from smlib.errors import DataError, SmlibError
 from smlib.layout import CONTACT_CHANNELS, GROUND_CHANNELS, N_FEATURES, N_ROTATION, ROOT_CHANNELS, YAW_CHANNEL
-from smlib.normalize import wrap_angle
+from smlib.normalize import turn_ground, wrap_angle
 from smlib.postprocess import place_on_floor
 from smlib.recipe import FINAL_TIMESTEP
 from smlib.runs import Run
@@ -545,12 +545,6 @@ def _frame_mask(n_frames: int, keep_start: int, keep_end: int, like: Tensor) -> 
     return mask
 
 
-def _turn_ground(ground: np.ndarray, turn: np.ndarray) -> np.ndarray:
-    """Ground vectors ``[B, T, 2]`` (x, z) turned by ``turn [B]`` radians of yaw (yaw = atan2(f_x, f_z))."""
-    cos, sin = np.cos(turn)[:, None], np.sin(turn)[:, None]
-    return np.stack([ground[..., 0] * cos + ground[..., 1] * sin, -ground[..., 0] * sin + ground[..., 1] * cos], -1)
-
-
 def _join_roots(generated: np.ndarray, source: np.ndarray, keep_start: int, keep_end: int) -> np.ndarray:
     """The generated root ``[B, T, 4]`` between the kept frames, moved and turned so it meets the
     source's root at both joins: the path is anchored at the last kept start frame and turned to
@@ -562,7 +556,7 @@ def _join_roots(generated: np.ndarray, source: np.ndarray, keep_start: int, keep
     steps = np.diff(out, axis=1)
     steps[..., 3] = wrap_angle(steps[..., 3])
     turn = wrap_angle(source[a, 3] - out[:, a, 3])  # [B]: the generated facing onto the source's
-    steps[..., [0, 2]] = _turn_ground(steps[..., [0, 2]], turn)
+    steps[..., [0, 2]] = turn_ground(steps[..., [0, 2]], turn)
     gap = np.cumsum(steps[:, a:b], axis=1)  # [B, b - a, 4] displacement from frame a
     start = source[None, a]
     if keep_end:
@@ -728,7 +722,7 @@ def _continue_root(pieces: list[np.ndarray], raw: np.ndarray, overlap: int) -> n
     out = np.array(raw)
     root = root_of(out).copy()
     # turning the facing by `turn` turns the path's world vectors the same way
-    ground = _turn_ground(root[..., [0, 2]] - start[:, None, [0, 2]], turn)
+    ground = turn_ground(root[..., [0, 2]] - start[:, None, [0, 2]], turn)
     root[..., 0], root[..., 2] = ground[..., 0] + anchor[:, None, 0], ground[..., 1] + anchor[:, None, 2]
     root[..., 1] += anchor[:, None, 1] - start[:, None, 1]
     root[..., 3] = wrap_angle(root[..., 3] + turn[:, None])

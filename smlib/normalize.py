@@ -19,7 +19,10 @@ import torch
 from smlib.errors import DataError
 from smlib.layout import N_MOTION, N_ROTATION, to_diffused
 
-__all__ = ["DEFAULT_STD_FLOOR", "REFERENCE_STD_FLOOR", "Array", "wrap_angle", "ROOT_FRAMES", "root_steps", "Normalizer"]
+__all__ = [
+    "DEFAULT_STD_FLOOR", "REFERENCE_STD_FLOOR", "Array", "wrap_angle", "turn_ground", "ROOT_FRAMES", "root_steps",
+    "Normalizer",
+]
 
 #: Default floor on the per-channel std, in quaternion units: 0.01 is about 1.1 degrees of
 #: rotation. Measured on the 56-file subset (rotation split, 40 training clips): the 104 moving
@@ -48,6 +51,13 @@ def _concat(parts: list[Array], axis: int) -> Array:
 def wrap_angle(a: Array) -> Array:
     """Angles wrapped to (-pi, pi] (numpy or torch)."""
     return np.pi - (np.pi - a) % (2 * np.pi)
+
+
+def turn_ground(ground: np.ndarray, turn: np.ndarray) -> np.ndarray:
+    """Ground vectors ``[B, T, 2]`` (x, z) turned by ``turn [B]`` radians of yaw (yaw = atan2(f_x, f_z)):
+    turning a root's facing by ``turn`` turns its path's world vectors this way."""
+    cos, sin = np.cos(turn)[:, None], np.sin(turn)[:, None]
+    return np.stack([ground[..., 0] * cos + ground[..., 1] * sin, -ground[..., 0] * sin + ground[..., 1] * cos], -1)
 
 
 def _unit_quaternions(x: Array) -> Array:

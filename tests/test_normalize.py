@@ -140,3 +140,25 @@ def test_local_root_steps_integrate_back_and_do_not_depend_on_the_world_directio
         assert torch.allclose(N.root_steps(walk, "local")[0, :, 0], torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64))
     with pytest.raises(DataError, match="root frame 'body'"):
         N.root_steps(raw, "body")
+
+
+def test_turn_ground_turns_the_facing_of_ground_vectors_and_keeps_their_length():
+    rng = np.random.default_rng(0)
+    ground, turn = rng.normal(size=(3, 5, 2)), rng.uniform(-4, 4, size=3)
+    turned = N.turn_ground(ground, turn)
+    yaw = np.arctan2(ground[..., 0], ground[..., 1])  # the features' yaw convention, atan2(x, z)
+    np.testing.assert_allclose(N.wrap_angle(np.arctan2(turned[..., 0], turned[..., 1]) - yaw - turn[:, None]), 0,
+                               atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(turned, axis=-1), np.linalg.norm(ground, axis=-1), rtol=1e-12)
+    np.testing.assert_allclose(N.turn_ground(np.array([[[0.0, 1.0]]]), np.array([np.pi / 2])), [[[1.0, 0.0]]],
+                               atol=1e-15)
+
+
+def test_diffused_channels_are_the_active_rotations_then_the_root_without_heads(windows):
+    normalizer = N.Normalizer.fit(windows)
+    x = normalizer.normalize(torch.from_numpy(windows[:3, :, :128].transpose(0, 2, 1).copy()))
+    rot, root = normalizer.split(x)
+    heads_x0, heads_root = normalizer.diffused_channels(x, multitask=True)
+    plain_x0, _ = normalizer.diffused_channels(x, multitask=False)
+    assert torch.equal(heads_x0, rot) and torch.equal(heads_root, root)
+    assert torch.equal(plain_x0, torch.cat([rot, root], dim=1))
