@@ -106,7 +106,7 @@ class Budget:
     n_samples: int
     sampler: str = "ddim"
     sampling_steps: int = 50
-    classifier_steps: int | None = None  # None: smlib.evaluate's default
+    classifier_steps: int | None = None  # None: smlib.classifiers' default
     n_boot: int = 200
     batch_size: int | None = None
     device: str = "auto"

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+import smlib.classifiers
 import smlib.evaluate as E
 import smlib.train as T
 from smlib.classifiers import Classifiers, load_classifiers
@@ -100,7 +101,7 @@ def test_evaluate_rejects_bad_requests(tiny_run: Path, xia: PreparedData, classi
 
 def test_cli_writes_metrics_and_trains_missing_classifiers(tiny_run: Path, xia: PreparedData, tmp_path: Path,
                                                            capsys, monkeypatch):
-    monkeypatch.setattr(E, "classifier_steps", lambda: 3)  # the real budget is tested above
+    monkeypatch.setattr(smlib.classifiers, "classifier_steps", lambda: 3)  # the real budget is tested above
     npz = xia.save(tmp_path / "data.npz")
     out, dump, cls = tmp_path / "metrics.json", tmp_path / "features.npz", tmp_path / "new" / "classifiers.pt"
     code = main(["evaluate", "--checkpoint", str(tiny_run), "--data", str(npz), "--out", str(out),
