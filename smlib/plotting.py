@@ -34,7 +34,8 @@ from smlib.skeleton import FOOT_JOINTS, JOINT_NAMES, PARENTS
 __all__ = [
     "LEFT_COLOR", "RIGHT_COLOR", "CONTACT_COLOR", "PATH_COLOR", "FLOOR_LIGHT", "FLOOR_DARK", "clip_positions",
     "clip_contacts", "to_z_up", "bone_colors", "plot_pose", "plot_root_path", "animate_grid", "animate",
-    "frame_count", "to_jshtml", "save_gif", "save_mp4", "filmstrip", "plot_architecture",
+    "frame_count", "to_jshtml", "save_gif", "save_mp4", "filmstrip", "plot_architecture", "MIN_TEXT_PIXELS",
+    "TITLE_POINTS", "ARCHITECTURE_DPI", "text_points",
 ]
 
 LEFT_COLOR, RIGHT_COLOR, CONTACT_COLOR = "#c0392b", "#2b4c7e", "#f39c12"
