@@ -52,7 +52,8 @@ from smlib.xia import CONTENTS, STYLES, parse_clip_name, parse_labels
 __all__ = [
     "METHODS", "GUIDED_STEPS", "load_clip", "check_length", "RootGuidance", "root_of", "with_root", "path_steps",
     "transfer", "read_path", "path_root", "follow_path", "JOIN_SPAN", "smooth_joins", "smooth_root_joins",
-    "inbetween", "LongClip", "generate_long",
+    "inbetween", "LongClip", "generate_long", "LONG_WINDOW", "LONG_OVERLAP", "FAMILIAR_QUANTILE", "Familiarity",
+    "style_transfer", "transfer_windows",
 ]
 
 METHODS = ("sdedit", "inversion")

@@ -50,7 +50,7 @@ from smlib.windows import WindowSet
 __all__ = [
     "REFERENCE_SPLITS", "WINDOW_CHOICES", "matched_labels", "GeneratedWindows", "generate_windows",
     "denoising_error", "jsonable", "reference_windows", "evaluate_model", "clip_predictions", "evaluate_transfer",
-    "format_transfer", "format_metrics",
+    "format_transfer", "format_metrics", "MAX_LAG", "timing", "transfer_scores", "evaluate_clips", "format_clips",
 ]
 
 REFERENCE_SPLITS = ("heldout", "validation")

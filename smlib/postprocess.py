@@ -35,7 +35,10 @@ from smlib.layout import CONTACT_CHANNELS, N_FEATURES, N_MOTION, POSITION_CHANNE
 from smlib.rotations import fix_quaternion_signs, quat_mul, quat_normalize, quat_to_matrix
 from smlib.skeleton import FOOT_JOINTS, unit_scale
 
-__all__ = ["LEGS", "smooth_features", "contact_targets", "solve_leg_ik", "remove_foot_skating", "export_bvh"]
+__all__ = [
+    "LEGS", "smooth_features", "contact_targets", "solve_leg_ik", "remove_foot_skating", "export_bvh",
+    "FLOOR_SIGMA", "FLOOR_FADE", "floor_offsets", "place_on_floor",
+]
 
 #: The two leg chains of the CMU skeleton (upper leg, lower leg, foot, toe), left then right.
 #: IK rotates the first three joints of each; the last two are the contact joints (FOOT_JOINTS).
