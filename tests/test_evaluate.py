@@ -188,7 +188,7 @@ def test_ratio_intervals_are_exact_where_every_replicate_has_the_same_ratio():
 
 
 def test_evaluate_clips_scores_a_labelled_folder_and_names_what_it_skipped(tiny_run: Path, xia: PreparedData,
-                                                                           classifiers: E.Classifiers, bvh_dir: Path,
+                                                                           classifiers: Classifiers, bvh_dir: Path,
                                                                            tmp_path: Path):
     from smlib.bvh import read_bvh, write_bvh
     from smlib.editing import Familiarity
@@ -198,7 +198,7 @@ def test_evaluate_clips_scores_a_labelled_folder_and_names_what_it_skipped(tiny_
     write_bvh(folder / "walk_at_30.bvh", read_bvh(bvh_dir / "neutral_01_000.bvh").downsample(4))
     (folder / "broken.bvh").write_text("HIERARCHY\nROOT Hips\n")
     (folder / "labels.csv").write_text("file,style,content\nwalk_at_30.bvh,neutral,walk\nbroken.bvh,old,run\n")
-    run = T.load_run(tiny_run)
+    run = load_run(tiny_run)
     result = E.evaluate_clips(run, folder, classifiers, sampling_steps=3, familiarity=Familiarity.fit(run, xia),
                               say=lambda *a: None)
     (row,) = result["clips"]
@@ -214,7 +214,7 @@ def test_evaluate_clips_scores_a_labelled_folder_and_names_what_it_skipped(tiny_
     assert lag == 4 and correlation == pytest.approx(np.corrcoef(ahead, source)[0, 1], abs=0.05)
 
 
-def test_cli_evaluate_transfer_clips_writes_the_scores(tiny_run: Path, xia: PreparedData, classifiers: E.Classifiers,
+def test_cli_evaluate_transfer_clips_writes_the_scores(tiny_run: Path, xia: PreparedData, classifiers: Classifiers,
                                                        bvh_dir: Path, tmp_path: Path, capsys):
     import shutil
 
