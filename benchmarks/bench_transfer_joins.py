@@ -23,11 +23,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout without installing
 from smlib import config  # noqa: E402
 from smlib.clips import read_clip  # noqa: E402
-from smlib.data import ensure_xia  # noqa: E402
 from smlib.editing import LONG_OVERLAP, LONG_WINDOW, transfer, transfer_windows  # noqa: E402
 from smlib.features import joint_positions  # noqa: E402
 from smlib.metrics import seam_peaks  # noqa: E402
 from smlib.runs import load_run  # noqa: E402
+from smlib.xia import ensure_xia  # noqa: E402
 from smlib.xia import read_labels  # noqa: E402
 
 
