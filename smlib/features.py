@@ -43,11 +43,12 @@ from .errors import DataError
 from .kinematics import forward_kinematics
 from .rotations import quat_between, quat_mul, quat_normalize, quat_to_matrix, yaw_quat
 
-from .layout import N_FEATURES, N_JOINTS, N_MOTION, POSITION_CHANNELS, ROTATION_CHANNELS, YAW_CHANNEL
+from .layout import CONTACT_CHANNELS, N_FEATURES, N_JOINTS, N_MOTION, POSITION_CHANNELS, ROTATION_CHANNELS, YAW_CHANNEL
 
 __all__ = [
     "CONTACT_THRESHOLD", "FACING_SIGMA", "UP", "FORWARD", "foot_contacts", "facing_directions",
     "motion_to_features", "features_to_motion", "joint_positions", "foot_positions", "gait_phase",
+    "mirror_features",
 ]
 
 CONTACT_THRESHOLD = 0.05  # squared BVH units per 30-fps frame

@@ -34,6 +34,7 @@ from .errors import SmlibError
 __all__ = [
     "JOINT_NAMES", "PARENTS", "OFFSETS", "END_SITES", "CHOSEN_JOINTS", "CHOSEN_PARENTS", "FOOT_JOINTS", "KNEES",
     "ELBOWS", "CONSTANT_JOINTS", "UNIT_METRES", "UNIT_SCALES", "EULER_ORDER", "unit_scale", "cmu_motion",
+    "MIRROR_JOINTS", "MIRROR_CONTACTS",
 ]
 
 JOINT_NAMES: tuple[str, ...] = (

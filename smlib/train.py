@@ -67,7 +67,7 @@ from smlib.runs import (
 
 __all__ = [
     "active_terms", "EpochBatches", "EMA", "hard_contacts", "discriminator_input", "loss_terms", "label_counts",
-    "train", "apply_overrides",
+    "train", "apply_overrides", "r1_penalty",
 ]
 
 

@@ -24,7 +24,8 @@ from smlib.rotations import fix_quaternion_signs
 
 __all__ = [
     "WINDOW", "STEP", "QUATERNION_SIGNS", "count_windows", "window_slices", "make_windows", "padded_windows",
-    "continuous_quaternion_signs", "WindowSet", "WINDOW_FIELDS", "window_clips",
+    "continuous_quaternion_signs", "WindowSet", "WINDOW_FIELDS", "window_clips", "crop_windows",
+    "augmented_windows",
 ]
 
 WINDOW = 32
