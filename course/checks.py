@@ -972,7 +972,7 @@ def check_ground_penalty(penalty: Callable[[Any, float], Any]) -> None:
     feet = rng.normal(size=(3, 12, 4, 3))
     feet[..., 1] = floor + np.abs(feet[..., 1])
     feet[0, :3, 1, 1] = floor  # feet planted exactly on the floor
-    switched = ("smlib.losses.foot_skate_loss", "smlib.postprocess.foot_skating")
+    switched = ("smlib.losses.foot_skate_loss", "smlib.metrics.foot_skating")
 
     def value(x: np.ndarray) -> tuple[float, np.ndarray]:
         probe = torch.tensor(x, requires_grad=True)

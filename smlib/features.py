@@ -141,7 +141,7 @@ def mirror_features(features: np.ndarray) -> np.ndarray:
     if features.ndim < 2 or features.shape[-1] not in (N_MOTION, N_FEATURES):
         raise DataError(f"mirror_features: features of shape {features.shape}; expected [..., T, {N_MOTION}] "
                         f"or [..., T, {N_FEATURES}]")
-    quats = features[..., ROTATION_CHANNELS].reshape(*features.shape[:-1], skeleton.N_JOINTS, 4)
+    quats = features[..., ROTATION_CHANNELS].reshape(*features.shape[:-1], N_JOINTS, 4)
     quats = quats[..., list(skeleton.MIRROR_JOINTS), :] * np.array([1.0, 1.0, -1.0, -1.0])
     mirrored = features.copy()
     mirrored[..., ROTATION_CHANNELS] = quats.reshape(*features.shape[:-1], -1)
