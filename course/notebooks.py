@@ -293,7 +293,8 @@ def unbacked_numbers(notebook: dict, results_text: str = "", notebooks: dict[str
     symbol, ``$t = 252$``; a formula's powers and terms, and arithmetic on numbers the reader can
     redo, ``$7500/7509 \\approx 0.9988$``, are not values). A sentence naming another notebook ("notebook 08 found ...")
     may be backed by that notebook's outputs, ``notebooks`` (two-digit number -> output text, from
-    ``output_texts``); its numbers are checked against them. Exempt: numbers in code spans, in
+    ``output_texts``); its numbers are checked against them. Exempt: the header's run time (checked
+    against the cells' timestamps instead), numbers in code spans, in
     links, years, and any number in a sentence (or table row) that quotes the paper or another
     publication (``PAPER_WORDS``). Method constants belong in code spans, e.g. `0.02`.
     The check is loose for short numbers: with the results files' thousands of values, almost
@@ -306,7 +307,8 @@ def unbacked_numbers(notebook: dict, results_text: str = "", notebooks: dict[str
     for index, cell in enumerate(notebook.get("cells", [])):
         if cell["cell_type"] != "markdown":
             continue
-        text = _MATH.sub(_math_values, _source(cell))
+        text = _RUN_TIME.sub(r"\1\3", _source(cell))  # the header's run time: checked by run_time_problems
+        text = _MATH.sub(_math_values, text)
         for pattern in _STRIP:
             text = pattern.sub(" ", text)
         for sentence in _sentences(text):
