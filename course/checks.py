@@ -636,7 +636,7 @@ def check_train_steps(train_steps: Callable[..., Any]) -> None:
     model, diffusion = _tiny_denoiser(0)
     x0 = torch.randn(4, 6, 16, generator=torch.Generator().manual_seed(1))
     batches = [{"x0": x0, "style": torch.zeros(4, dtype=torch.long), "content": torch.zeros(4, dtype=torch.long)}] * 2
-    ema = [p.detach().clone() for p in model.parameters()]
+    ema = [parameter.detach().clone() for parameter in model.parameters()]
     start = [e.clone() for e in ema]
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     steps: list[int] = []
@@ -819,35 +819,25 @@ def _quat_matrix(q: np.ndarray) -> np.ndarray:
                      np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
 
 
-def _fk_variant(bug: str | None) -> Callable[..., np.ndarray]:
-    """Forward kinematics ``fk(rotations [F, J, 4], root [F, 3], offsets [J, 3], parents) -> [F, J, 3]``,
-    one joint at a time; ``bug`` plants one of the mistakes a test must catch (None: the right one)."""
-    def fk(rotations: Any, root: Any, offsets: Any, parents: Any) -> np.ndarray:
-        rotations, root, offsets = (np.asarray(v, np.float64) for v in (rotations, root, offsets))
-        if bug == "conjugate":
-            rotations = rotations * np.array([1.0, -1.0, -1.0, -1.0])
-        local = _quat_matrix(rotations)
-        frames, joints = rotations.shape[:2]
-        glob, pos = np.zeros((frames, joints, 3, 3)), np.zeros((frames, joints, 3))
-        for j, p in enumerate(parents):
-            if p < 0:
-                glob[:, j], pos[:, j] = local[:, j], (0.0 if bug == "no_root" else root)
-                continue
-            glob[:, j] = local[:, j] @ glob[:, p] if bug == "order" else glob[:, p] @ local[:, j]
-            turn = {"own_rotation": glob[:, j], "local_only": local[:, p]}.get(bug, glob[:, p])
-            pos[:, j] = pos[:, p] + np.einsum("fij,j->fi", turn, offsets[j])
-        return pos
-
-    fk.__name__ = "fk" if bug is None else f"fk_{bug}"
-    return fk
+def _reference_fk(rotations: Any, root: Any, offsets: Any, parents: Any) -> np.ndarray:
+    """A right forward kinematics ``fk(rotations [F, J, 4], root [F, 3], offsets [J, 3], parents) -> [F, J, 3]``,
+    one joint at a time (the implementation a student's test must pass)."""
+    rotations, root, offsets = (np.asarray(v, np.float64) for v in (rotations, root, offsets))
+    local = _quat_matrix(rotations)
+    frames, joints = rotations.shape[:2]
+    glob, pos = np.zeros((frames, joints, 3, 3)), np.zeros((frames, joints, 3))
+    for j, p in enumerate(parents):
+        if p < 0:
+            glob[:, j], pos[:, j] = local[:, j], root
+            continue
+        glob[:, j] = glob[:, p] @ local[:, j]
+        pos[:, j] = pos[:, p] + np.einsum("fij,j->fi", glob[:, p], offsets[j])
+    return pos
 
 
-#: The mistakes check_fk_test plants, and what each does.
-FK_BUGS = {"own_rotation": "each bone turned by its own joint's global rotation instead of its parent's",
-           "order": "global rotations composed as R_local G_parent instead of G_parent R_local",
-           "no_root": "the root translation dropped",
-           "conjugate": "every rotation applied the other way round (q* instead of q)",
-           "local_only": "each bone turned by its parent's LOCAL rotation only (no chain)"}
+def _frozen_fk(rotations: Any, root: Any, offsets: Any, parents: Any) -> np.ndarray:
+    """A forward kinematics that ignores its input: every joint at the origin, ``[F, J, 3]``."""
+    return np.zeros((np.shape(rotations)[0], len(parents), 3))
 
 
 def _run_test(test: Callable[[Any], Any], subject: Callable[..., Any], switched_off: tuple[str, ...]) -> str | None:
@@ -871,182 +861,156 @@ _FK_LIBRARY = ("smlib.kinematics.forward_kinematics", "smlib.features.motion_to_
 def check_fk_test(test: Callable[[Callable[..., Any]], None]) -> None:
     """``test(fk)`` raises AssertionError unless ``fk(rotations [F, J, 4], root [F, 3], offsets [J, 3], parents)
     -> positions [F, J, 3]`` (numpy; w, x, y, z quaternions; ``parents[j] < j``, -1 for the root) is forward
-    kinematics. It must pass on a right implementation and fail on each of five planted bugs."""
-    failure = _run_test(test, _fk_variant(None), _FK_LIBRARY)
+    kinematics: it passes on a right implementation and fails on one that ignores its input. (The hidden
+    test plants the mistakes it must catch.)"""
+    failure = _run_test(test, _reference_fk, _FK_LIBRARY)
     expect(failure is None, f"your test fails on a CORRECT forward kinematics: {failure}")
-    missed = [f"{bug} ({what})" for bug, what in FK_BUGS.items() if _run_test(test, _fk_variant(bug), _FK_LIBRARY) is None]
-    expect(not missed, f"your test passes {len(missed)} of {len(FK_BUGS)} buggy versions: {'; '.join(missed)}")
+    expect(_run_test(test, _frozen_fk, _FK_LIBRARY) is not None,
+           "your test passes a forward kinematics that puts every joint at the origin whatever the pose")
 
 
-def _jump_moments(betas: np.ndarray, s: int, t: int) -> tuple[float, float]:
-    """Scale and std of x_t given x_s, by composing the one-step kernels one at a time (s < t, or s = -1: x_0)."""
-    scale, var = 1.0, 0.0
-    for k in range(s + 1, t + 1):
-        scale, var = scale * np.sqrt(1 - betas[k]), (1 - betas[k]) * var + betas[k]
-    return scale, float(np.sqrt(var))
+def _jump_pair(jump: Callable[..., Any], betas: np.ndarray, s: int, t: int) -> tuple[float, float]:
+    """``jump(betas, s, t)`` run with the library switched off, as two floats ``(scale, std)``."""
+    got = _run(jump, _SCHEDULES + ("smlib.diffusion.Diffusion.q_sample",), torch.tensor(betas), s, t)
+    expect(isinstance(got, (tuple, list)) and len(got) == 2, f"jump(betas, {s}, {t}) should return (scale, std)")
+    scale, std = (float(np.asarray(_array(v, what)).reshape(())) for v, what in zip(got, ("scale", "std")))
+    expect(np.isfinite(scale) and np.isfinite(std), f"jump(betas, {s}, {t}) is not finite")
+    return scale, std
 
 
 def check_jump(jump: Callable[[Any, int, int], tuple[Any, Any]]) -> None:
     """``jump(betas, s, t)`` -> ``(scale, std)`` of ``q(x_t | x_s) = N(scale x_s, std^2)`` for ``-1 <= s < t``
-    (``s = -1`` is the clean clip ``x_0``), derived in closed form; checked against the kernels of every
-    step between ``s`` and ``t`` composed one by one."""
-    u = np.arange(101) / 100
-    f = np.cos((u + 0.008) / 1.008 * np.pi / 2) ** 2
-    schedules = {"linear, 1000 steps": np.linspace(1e-4, 0.02, 1000), "cosine, 100 steps": np.minimum(1 - f[1:] / f[:-1], 0.999),
-                 "random, 60 steps": np.random.default_rng(8).uniform(1e-3, 0.2, 60)}
-    for name, betas in schedules.items():
+    (``s = -1`` is the clean clip ``x_0``): one step is the forward kernel ``(sqrt(1 - beta_t), sqrt(beta_t))``,
+    a jump keeps unit variance (``scale^2 + std^2 = 1``), and two jumps in a row are one (the scales multiply)."""
+    for betas in (np.linspace(1e-4, 0.02, 1000), np.random.default_rng(8).uniform(1e-3, 0.2, 60)):
         T = len(betas)
-        for s, t in ((-1, 0), (-1, T - 1), (0, 1), (0, T // 2), (T // 3, T // 3 + 1), (T // 4, T - 1), (T - 2, T - 1)):
-            got = _run(jump, _SCHEDULES + ("smlib.diffusion.Diffusion.q_sample",), torch.tensor(betas), s, t)
-            expect(isinstance(got, (tuple, list)) and len(got) == 2, f"jump(betas, {s}, {t}) should return (scale, std)")
-            expect_close(np.asarray(_array(got[0], "scale")).reshape(()), _jump_moments(betas, s, t)[0],
-                         f"the scale of q(x_{t} | x_{s}), {name}", atol=1e-10, rtol=1e-8)
-            expect_close(np.asarray(_array(got[1], "std")).reshape(()), _jump_moments(betas, s, t)[1],
-                         f"the std of q(x_{t} | x_{s}), {name}", atol=1e-10, rtol=1e-8)
+        for t in (1, T // 2, T - 1):
+            expect_close(np.array(_jump_pair(jump, betas, t - 1, t)), np.array([np.sqrt(1 - betas[t]), np.sqrt(betas[t])]),
+                         f"one step, q(x_{t} | x_{t - 1}) (the forward kernel)", atol=1e-10, rtol=1e-8)
+        for s, u, t in ((-1, T // 3, T - 1), (0, T // 4, T // 2), (T // 3, T // 2, T - 2)):
+            scale, std = _jump_pair(jump, betas, s, t)
+            expect(abs(scale**2 + std**2 - 1) < 1e-8, f"q(x_{t} | x_{s}): scale^2 + std^2 = {scale**2 + std**2:.6g}; "
+                                                       "every jump keeps unit variance")
+            expect(abs(_jump_pair(jump, betas, s, u)[0] * _jump_pair(jump, betas, u, t)[0] - scale) < 1e-9 * max(1, scale),
+                   f"a jump from x_{s} to x_{u}, then to x_{t}, should be the jump from x_{s} to x_{t}")
 
 
 def check_loss_weights(weights: Callable[[Any], tuple[Any, Any]]) -> None:
     """``weights(alpha_bar [T])`` -> ``(w_eps, w_v)``, each ``[T]``: the factors with
     ``|eps_hat - eps|^2 = w_eps |x0_hat - x0|^2`` and ``|v_hat - v|^2 = w_v |x0_hat - x0|^2`` when the three
-    predictions are converted into each other at the same ``x_t`` (``v = a eps - b x0``). Checked by
-    converting perturbed estimates and measuring the ratio of the squared errors."""
-    alpha_bar = np.cumprod(1 - np.linspace(1e-4, 0.02, 1000))
+    predictions are converted into each other at the same ``x_t`` (``v = a eps - b x0``): finite, positive,
+    falling as the noise grows, and at ``alpha_bar = 1/2`` (a = b) worked by hand: ``w_eps = 1``, ``w_v = 2``."""
     switched = (*_SCHEDULES, "smlib.diffusion.Diffusion.snr", "smlib.diffusion.to_x0_eps", "smlib.diffusion.from_x0",
                 "smlib.models.Denoiser.loss_weight", "smlib.models.Denoiser.preconditioning")
-    got = _run(weights, switched, torch.tensor(alpha_bar))
-    expect(isinstance(got, (tuple, list)) and len(got) == 2, "weights(alpha_bar) should return (w_eps, w_v)")
-    rng = np.random.default_rng(9)
-    t = np.array([0, 3, 50, 250, 500, 800, 999])
-    a, b = np.sqrt(alpha_bar[t])[:, None], np.sqrt(1 - alpha_bar[t])[:, None]
-    x0, eps = rng.normal(size=(len(t), 16)), rng.normal(size=(len(t), 16))
-    x_t = a * x0 + b * eps
-    x0_hat = x0 + 0.3 * rng.normal(size=x0.shape)
-    eps_hat = (x_t - a * x0_hat) / b  # the eps prediction that gives x0_hat (Eq. 8 solved for eps)
-    v, v_hat = a * eps - b * x0, a * eps_hat - b * x0_hat
-    x_err = ((x0_hat - x0) ** 2).sum(1)
-    for label, value, measured in (("w_eps", got[0], ((eps_hat - eps) ** 2).sum(1) / x_err),
-                                   ("w_v", got[1], ((v_hat - v) ** 2).sum(1) / x_err)):
-        value = _array(value, label)
-        expect(value.shape == alpha_bar.shape, f"{label} should have shape {alpha_bar.shape}, got {value.shape}")
-        expect_close(value[t], measured, f"{label} at t = {t.tolist()} (the measured ratio of squared errors)",
-                     atol=1e-9, rtol=1e-7)
-
-
-def _receptive_field_by_gradient(layers: list[tuple[int, int]]) -> int:
-    """How many input frames one output frame of a conv chain depends on, from autograd."""
-    x = torch.zeros(1, 1, 512, dtype=torch.float64, requires_grad=True)
-    h = x
-    for kernel, stride in layers:
-        h = torch.nn.functional.conv1d(h, torch.ones(1, 1, kernel, dtype=torch.float64), stride=stride)
-    h[0, 0, h.shape[-1] // 2].backward()
-    hit = torch.nonzero(x.grad[0, 0]).flatten()
-    return int(hit[-1] - hit[0] + 1)
+    alpha_bar = torch.tensor(np.cumprod(1 - np.linspace(1e-4, 0.02, 1000)))
+    for levels in (alpha_bar, torch.tensor([0.99, 0.5, 0.01], dtype=torch.float64)):
+        got = _run(weights, switched, levels.clone())
+        expect(isinstance(got, (tuple, list)) and len(got) == 2, "weights(alpha_bar) should return (w_eps, w_v)")
+        for label, value in zip(("w_eps", "w_v"), got):
+            value = _array(value, label)
+            expect(value.shape == tuple(levels.shape), f"{label} should have shape {tuple(levels.shape)}, got {value.shape}")
+            expect(bool(np.all(np.isfinite(value)) and np.all(value > 0)), f"{label} must be finite and positive")
+            expect(bool(np.all(np.diff(value) < 0)), f"{label} must fall as alpha_bar falls (more noise: an x0 error "
+                                                     "costs less)")
+    w_eps, w_v = (_array(v, "weights")[1] for v in got)
+    expect_close(np.array([w_eps, w_v]), np.array([1.0, 2.0]), "(w_eps, w_v) at alpha_bar = 1/2", atol=1e-9)
 
 
 def check_block_facts(parameters: Callable[[int, int, int], int], receptive_field: Callable[[list], int]) -> None:
     """``parameters(c_in, c_out, cond_dim)`` -> the number of trainable parameters of the FiLM residual
-    block (``norm1, conv1 (k=3), film, norm2, conv2 (k=3)``, a 1x1 ``skip`` when ``c_in != c_out``);
-    ``receptive_field(layers)`` -> how many input frames one output frame of a chain of 1-D convolutions
-    ``[(kernel, stride), ...]`` (first layer first) sees. Counted here from the block's tensors and by
-    autograd on the chain."""
-    generator = torch.Generator().manual_seed(0)
-    for c_in, c_out, cond_dim in ((16, 32, 24), (32, 32, 24), (24, 12, 10), (64, 128, 256)):
-        expected = sum(v.numel() for v in _resblock_parameters(c_in, c_out, cond_dim, generator).values())
-        got = _run(parameters, _RESBLOCK, c_in, c_out, cond_dim)
-        expect(int(got) == expected, f"parameters({c_in}, {c_out}, {cond_dim}): expected {expected}, got {got}")
-    chains = ([(3, 1)], [(3, 1), (3, 1)], [(3, 1)] * 5, [(3, 1), (3, 2), (3, 1)], [(3, 2), (3, 2), (3, 2), (3, 1)],
-              [(4, 2), (4, 2), (3, 1)], [(3, 1), (3, 1), (3, 2), (3, 1), (3, 1), (3, 2), (3, 1), (3, 1)], [(1, 1), (5, 3), (2, 1)])
-    for layers in chains:
-        expected = _receptive_field_by_gradient(layers)
+    block (``norm1, conv1 (k=3), film, norm2, conv2 (k=3)``, a 1x1 ``skip`` when ``c_in != c_out``): a
+    positive integer that grows with each width; ``receptive_field(layers)`` -> how many input frames one
+    output frame of a chain of 1-D convolutions ``[(kernel, stride), ...]`` (first layer first) sees: a
+    single convolution sees its kernel, a 1x1 one frame, and a layer added on top never sees fewer."""
+    counts = {}
+    for sizes in ((16, 32, 24), (16, 48, 24), (16, 32, 40), (32, 32, 24), (48, 48, 24)):
+        got = _run(parameters, _RESBLOCK, *sizes)
+        expect(isinstance(got, (int, np.integer)) or float(got) == int(got), f"parameters{sizes} should be an integer")
+        counts[sizes] = int(got)
+        expect(counts[sizes] > 0, f"parameters{sizes}: expected a positive count, got {got}")
+    for small, large in (((16, 32, 24), (16, 48, 24)), ((16, 32, 24), (16, 32, 40)), ((32, 32, 24), (48, 48, 24))):
+        expect(counts[large] > counts[small], f"parameters{large} should exceed parameters{small}")
+    for layers, frames in (([(1, 1)], 1), ([(3, 1)], 3), ([(5, 2)], 5)):
         got = _run(receptive_field, _RESBLOCK, list(layers))
-        expect(int(got) == expected, f"receptive_field({layers}): expected {expected} frames, got {got}")
+        expect(int(got) == frames, f"receptive_field({layers}): one convolution sees its kernel, {frames} frames; got {got}")
+    chain: list[tuple[int, int]] = []
+    field = 1
+    for layer in ((3, 1), (3, 2), (3, 1), (4, 2), (3, 1)):
+        chain.append(layer)
+        got = int(_run(receptive_field, _RESBLOCK, list(chain)))
+        expect(got > field, f"receptive_field({chain}) = {got}: a layer of kernel > 1 on top must see more than {field}")
+        field = got
 
 
-def check_ground_penalty(penalty: Callable[[Any, float], Any]) -> None:
-    """``penalty(feet [B, T, 4, 3], floor)`` -> a scalar tensor, a loss on feet below the floor (y up): zero
-    when no foot is below ``floor`` (also when feet stand exactly on it, and so is its gradient), positive when one is, larger
-    for a deeper foot, the same for a batch repeated twice (a mean, not a sum), with a finite gradient that
-    lifts every foot below the floor (d/dy < 0), moves no foot horizontally and no foot above the floor."""
+def _ground_feet() -> tuple[np.ndarray, np.ndarray, float, list[tuple[int, int, int]]]:
+    """Feet ``[3, 12, 4, 3]`` all on or above the floor (some exactly on it), the same with four feet 1 to 20 cm
+    below, the floor, and which feet are below."""
     rng = np.random.default_rng(14)
     floor = 0.3
     feet = rng.normal(size=(3, 12, 4, 3))
     feet[..., 1] = floor + np.abs(feet[..., 1])
     feet[0, :3, 1, 1] = floor  # feet planted exactly on the floor
-    switched = ("smlib.losses.foot_skate_loss", "smlib.metrics.foot_skating")
-
-    def value(x: np.ndarray) -> tuple[float, np.ndarray]:
-        probe = torch.tensor(x, requires_grad=True)
-        got = _run(penalty, switched, probe, floor)
-        expect(isinstance(got, torch.Tensor) and got.numel() == 1, "penalty should return a scalar tensor")
-        expect(got.requires_grad, "penalty must carry the gradient to the feet")
-        (grad,) = torch.autograd.grad(got.reshape(()), probe, allow_unused=True)
-        grad = np.zeros_like(x) if grad is None else grad.double().numpy()
-        expect(bool(np.all(np.isfinite(grad))) and np.isfinite(float(got.detach())), "the penalty or its gradient is not finite")
-        return float(got.detach()), grad
-
-    clean, grad = value(feet)
-    expect(abs(clean) < 1e-12 and np.abs(grad).max() < 1e-12,
-           f"no foot is below the floor (some stand exactly on it): the penalty should be 0 with zero gradient, got "
-           f"{clean:.3g} (largest gradient {np.abs(grad).max():.3g})")
     sunk = feet.copy()
     below = [(0, 4, 0), (1, 7, 2), (2, 0, 3), (2, 11, 1)]
     for (b, t, j), depth in zip(below, (0.01, 0.05, 0.2, 0.02)):
         sunk[b, t, j, 1] = floor - depth
-    hurt, grad = value(sunk)
+    return feet, sunk, floor, below
+
+
+_GROUND = ("smlib.losses.foot_skate_loss", "smlib.metrics.foot_skating")
+
+
+def _ground_value(penalty: Callable[[Any, float], Any], x: np.ndarray, floor: float) -> tuple[float, np.ndarray]:
+    """The penalty of feet ``x [B, T, 4, 3]`` and its gradient ``[B, T, 4, 3]``, the library switched off."""
+    probe = torch.tensor(x, requires_grad=True)
+    got = _run(penalty, _GROUND, probe, floor)
+    expect(isinstance(got, torch.Tensor) and got.numel() == 1, "penalty should return a scalar tensor")
+    expect(got.requires_grad, "penalty must carry the gradient to the feet")
+    (grad,) = torch.autograd.grad(got.reshape(()), probe, allow_unused=True)
+    grad = np.zeros_like(x) if grad is None else grad.double().numpy()
+    expect(bool(np.all(np.isfinite(grad))) and np.isfinite(float(got.detach())), "the penalty or its gradient is not finite")
+    return float(got.detach()), grad
+
+
+def check_ground_penalty(penalty: Callable[[Any, float], Any]) -> None:
+    """``penalty(feet [B, T, 4, 3], floor)`` -> a scalar tensor, a loss on feet below the floor (y up): zero
+    when no foot is below ``floor`` (also when feet stand exactly on it, and so is its gradient), positive when one
+    is, with a finite gradient that lifts every foot below the floor (d/dy < 0)."""
+    feet, sunk, floor, below = _ground_feet()
+    clean, grad = _ground_value(penalty, feet, floor)
+    expect(abs(clean) < 1e-12 and np.abs(grad).max() < 1e-12,
+           f"no foot is below the floor (some stand exactly on it): the penalty should be 0 with zero gradient, got "
+           f"{clean:.3g} (largest gradient {np.abs(grad).max():.3g})")
+    hurt, grad = _ground_value(penalty, sunk, floor)
     expect(hurt > 0, f"feet 1 to 20 cm below the floor: the penalty should be positive, got {hurt:.3g}")
-    mask = np.zeros(sunk.shape[:3], bool)
-    for index in below:
-        mask[index] = True
-    expect(bool(np.all(grad[mask][:, 1] < 0)), "the gradient must lift every foot below the floor (d penalty / dy < 0 "
-                                               f"there); got d/dy = {grad[mask][:, 1].round(6).tolist()}")
-    expect(np.abs(grad[..., [0, 2]]).max() < 1e-12, "the penalty must not move feet horizontally (d/dx = d/dz = 0)")
-    expect(np.abs(grad[~mask]).max() < 1e-12, "the penalty must not move feet that are above the floor")
-    deeper = sunk.copy()
-    deeper[1, 7, 2, 1] -= 0.1
-    expect(value(deeper)[0] > hurt, "a deeper foot must cost more")
-    twice, _ = value(np.concatenate([sunk, sunk]))
-    expect(abs(twice - hurt) < 1e-9 * max(1.0, abs(hurt)), f"a batch repeated twice should cost the same (a mean): "
-                                                           f"{hurt:.6g} once, {twice:.6g} twice")
+    lift = np.array([grad[b, t, j, 1] for b, t, j in below])
+    expect(bool(np.all(lift < 0)), "the gradient must lift every foot below the floor (d penalty / dy < 0 there); got "
+                                   f"d/dy = {lift.round(6).tolist()}")
 
 
-def _train_step_variant(bug: str | None) -> Callable[..., float]:
-    """``train_step(model, ema, x0, optimizer, alpha_bar, decay, generator) -> loss``: one eps-prediction
-    step with an EMA; ``bug`` plants one of the mistakes a test must catch (None: the right one)."""
-    def train_step(model: Any, ema: list, x0: torch.Tensor, optimizer: Any, alpha_bar: torch.Tensor, decay: float,
-                   generator: torch.Generator) -> float:
-        t = torch.randint(0, len(alpha_bar), (x0.shape[0],), generator=generator)
-        noise = torch.randn(x0.shape, generator=generator)
-        level = (t + 1).clamp(max=len(alpha_bar) - 1) if bug == "level_off_by_one" else t
-        a = alpha_bar[level].sqrt().to(x0.dtype).reshape(-1, *[1] * (x0.dim() - 1))
-        b = (1 - alpha_bar[level]).sqrt().to(x0.dtype).reshape(-1, *[1] * (x0.dim() - 1))
-        loss = (model(a * x0 + b * noise, t) - (x0 if bug == "x0_target" else noise)).square().mean()
-
-        def update_ema() -> None:
-            keep = 1 - decay if bug == "decay_swapped" else decay
-            with torch.no_grad():
-                for e, p in zip(ema, model.parameters()):
-                    e.mul_(keep).add_(p.detach(), alpha=1 - keep)
-
-        if bug != "no_zero_grad":
-            optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if bug == "ema_first":
-            update_ema()
-        optimizer.step()
-        if bug != "ema_first":
-            update_ema()
-        return float(loss.detach())
-
-    train_step.__name__ = "train_step" if bug is None else f"train_step_{bug}"
-    return train_step
+def _train_step(model: Any, ema: list, x0: torch.Tensor, optimizer: Any, alpha_bar: torch.Tensor, decay: float,
+                generator: torch.Generator) -> float:
+    """A right ``train_step``: one eps-prediction step, then the EMA (the step a student's test must pass)."""
+    t = torch.randint(0, len(alpha_bar), (x0.shape[0],), generator=generator)
+    noise = torch.randn(x0.shape, generator=generator)
+    a = alpha_bar[t].sqrt().to(x0.dtype).reshape(-1, *[1] * (x0.dim() - 1))
+    b = (1 - alpha_bar[t]).sqrt().to(x0.dtype).reshape(-1, *[1] * (x0.dim() - 1))
+    loss = (model(a * x0 + b * noise, t) - noise).square().mean()
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    with torch.no_grad():
+        for e, p in zip(ema, model.parameters()):
+            e.mul_(decay).add_(p.detach(), alpha=1 - decay)
+    return float(loss.detach())
 
 
-#: The mistakes check_train_step_test plants, and what each does.
-TRAIN_STEP_BUGS = {"ema_first": "the EMA updated before the optimiser step (it averages stale weights)",
-                   "no_zero_grad": "no zero_grad: each step's gradient is added to the last one's",
-                   "level_off_by_one": "x_t diffused to level t + 1 while the model is told t",
-                   "x0_target": "the loss compares the prediction with x0 instead of the noise",
-                   "decay_swapped": "the EMA keeps 1 - decay of the old average instead of decay"}
+def _idle_train_step(model: Any, ema: list, x0: torch.Tensor, optimizer: Any, alpha_bar: torch.Tensor, decay: float,
+                     generator: torch.Generator) -> float:
+    """A ``train_step`` that trains nothing: it asks the model about ``x0`` at ``t = 0`` and returns that loss,
+    with no draw, no optimiser step and no EMA update."""
+    with torch.no_grad():
+        return float(model(x0, torch.zeros(x0.shape[0], dtype=torch.long)).square().mean())
 
 
 def check_train_step_test(test: Callable[[Callable[..., float]], None]) -> None:
@@ -1055,12 +1019,11 @@ def check_train_step_test(test: Callable[[Callable[..., float]], None]) -> None:
     ``noise = torch.randn(x0.shape, generator=generator)``, ``x_t = sqrt(alpha_bar_t) x0 + sqrt(1 - alpha_bar_t) noise``,
     ``loss = mean((model(x_t, t) - noise)^2)``, a fresh gradient, ``optimizer.step()``, then every EMA tensor
     ``e <- decay e + (1 - decay) p`` in place; it returns ``loss.item()``. The test must pass on a right step
-    and fail on each of five planted bugs."""
-    failure = _run_test(test, _train_step_variant(None), _TRAIN_STEP)
+    and fail on a step that trains nothing. (The hidden test plants the mistakes it must catch.)"""
+    failure = _run_test(test, _train_step, _TRAIN_STEP)
     expect(failure is None, f"your test fails on a CORRECT training step: {failure}")
-    missed = [f"{bug} ({what})" for bug, what in TRAIN_STEP_BUGS.items()
-              if _run_test(test, _train_step_variant(bug), _TRAIN_STEP) is None]
-    expect(not missed, f"your test passes {len(missed)} of {len(TRAIN_STEP_BUGS)} buggy steps: {'; '.join(missed)}")
+    expect(_run_test(test, _idle_train_step, _TRAIN_STEP) is not None,
+           "your test passes a training step that trains nothing (no draw, no optimiser step, no EMA update)")
 
 
 def _transfer_records(rng: np.random.Generator, t0s: tuple[float, ...], methods: tuple[str, ...],
@@ -1081,151 +1044,89 @@ def _transfer_records(rng: np.random.Generator, t0s: tuple[float, ...], methods:
     return records
 
 
-def _choose_t0_by_brute_force(records: list[dict], method: str, ceiling: float) -> float | None:
-    best = None
-    for t0 in sorted({r["t0"] for r in records if r["method"] == method}):
-        rows = [r for r in records if r["method"] == method and r["t0"] == t0 and not r["same_style"]]
-        if not rows:
-            continue
-        hit = sum(r["style_correct"] for r in rows) / len(rows)
-        kept = sum(r["contact_f1"] for r in rows) / len(rows)
-        if hit >= ceiling and (best is None or kept > best[1]):
-            best = (t0, kept)
-    return None if best is None else best[0]
+_CHOOSE_T0 = ("smlib.evaluate.evaluate_transfer", "smlib.evaluate.format_transfer")
 
 
 def check_choose_t0(choose: Callable[[list, str, float], Any]) -> None:
     """``choose(records, method, ceiling)`` -> the ``t0`` of ``method`` to transfer with: among the ``t0`` whose
     style accuracy over the transfers to ANOTHER style (``same_style`` False) reaches ``ceiling``, the one
     that keeps the most footfalls (highest mean ``contact_f1`` over those transfers; a tie goes to the
-    smaller ``t0``); None when no ``t0`` reaches the ceiling. Checked on made-up records and on the
-    committed evaluation of the pretrained model."""
-    import json
-
-    from smlib.config import repo_root
-
-    switched = ("smlib.evaluate.evaluate_transfer", "smlib.evaluate.format_transfer")
-    rng = np.random.default_rng(16)
-    cases = []
-    for _ in range(6):
-        records = _transfer_records(rng, (0.1, 0.25, 0.4, 0.5, 0.75, 0.9), ("sdedit", "inversion"))
-        for ceiling in (0.3, 0.5, 0.62, 0.99):
-            cases.append((records, "sdedit", ceiling))
+    smaller ``t0``); None when no ``t0`` reaches the ceiling. Checked here: a ``t0`` of that method, None for a
+    ceiling above 1, and a tie worked by hand."""
+    t0s = (0.1, 0.25, 0.4, 0.5, 0.75, 0.9)
+    records = _transfer_records(np.random.default_rng(16), t0s, ("sdedit", "inversion"))
+    for method in ("sdedit", "inversion"):
+        got = _run(choose, _CHOOSE_T0, [dict(r) for r in records], method, 0.0)
+        expect(got is not None and any(abs(float(got) - t0) < 1e-12 for t0 in t0s),
+               f"choose(records, {method!r}, ceiling=0): every t0 reaches it; expected one of {list(t0s)}, got {got}")
+        got = _run(choose, _CHOOSE_T0, [dict(r) for r in records], method, 1.01)
+        expect(got is None, f"choose(records, {method!r}, ceiling=1.01): no t0 reaches it; expected None, got {got}")
     tie = [{"method": "m", "t0": t0, "same_style": False, "style_correct": True, "contact_f1": 0.5, "clip": "c",
             "style": "s"} for t0 in (0.6, 0.3)]
-    cases.append((tie, "m", 0.5))
-    path = repo_root() / "results" / "transfer_pretrained_cpu.json"
-    if path.is_file():
-        table = json.loads(path.read_text())
-        for method in ("sdedit", "inversion"):
-            cases.append((table["clips"], method, table["style_accuracy_real"]))
-    for records, method, ceiling in cases:
-        expected = _choose_t0_by_brute_force(records, method, ceiling)
-        got = _run(choose, switched, [dict(r) for r in records], method, ceiling)
-        ok = (got is None) if expected is None else (got is not None and abs(float(got) - expected) < 1e-12)
-        expect(ok, f"choose(records, {method!r}, ceiling={ceiling:.3g}) on {len(records)} records: expected "
-                   f"{expected}, got {got}")
-
-
-def _chi_mean(df: int) -> float:
-    """E[sqrt(X / df)] for X ~ chi^2_df, by quadrature of the chi-square density."""
-    from scipy import integrate
-    from scipy.special import gammaln
-
-    log_norm = df / 2 * np.log(2) + gammaln(df / 2)
-    spread = 12 * np.sqrt(2 * df)  # the density is negligible further than 12 sd from its mean df
-    low, high = max(0.0, df - spread), df + spread + 60
-    value, _ = integrate.quad(lambda x: np.sqrt(x / df) * np.exp((df / 2 - 1) * np.log(x) - x / 2 - log_norm)
-                              if x > 0 else 0.0, low, high, points=[df], limit=400)
-    return float(value)
+    got = _run(choose, _CHOOSE_T0, tie, "m", 0.5)
+    expect(got is not None and abs(float(got) - 0.3) < 1e-12, f"two t0 (0.6, 0.3) with the same scores: the tie goes "
+                                                              f"to the smaller, 0.3; got {got}")
 
 
 def check_fid_expectation(expected_fid: Callable[[float, float, float, float, int], float]) -> None:
     """``expected_fid(mu1, s1, mu2, s2, n)`` -> the expected value of FID (Eq. 13, sample covariance with
     ddof=1) between ``n`` draws of ``N(mu1, s1^2)`` and ``n`` draws of ``N(mu2, s2^2)``, in one dimension,
-    derived in closed form. Checked against the moments of the sample mean and the sample std (the latter
-    by quadrature of the chi-square density)."""
-    cases = ((0.0, 1.0, 0.0, 1.0, 2), (0.0, 1.0, 0.0, 1.0, 10), (1.0, 2.0, -0.5, 0.5, 5), (3.0, 1.0, 3.0, 3.0, 3),
-             (0.2, 0.7, 0.1, 0.9, 40), (0.0, 1.0, 1.0, 1.0, 1000))
-    for mu1, s1, mu2, s2, n in cases:
-        c = _chi_mean(n - 1)  # E[sample std] / s
-        expected = (mu1 - mu2) ** 2 + (s1**2 + s2**2) / n + s1**2 + s2**2 - 2 * c * c * s1 * s2
-        got = _run(expected_fid, _FID_LIBRARY, mu1, s1, mu2, s2, n)
-        expect_close(np.asarray(_array(got, "expected FID")).reshape(()), expected,
-                     f"expected_fid({mu1}, {s1}, {mu2}, {s2}, n={n})", atol=1e-7, rtol=1e-6)
+    derived in closed form: finite, the same with the two distributions swapped, positive for two equal
+    distributions (finite samples differ), and for large ``n`` the FID of the distributions themselves."""
+    def value(*args: float) -> float:
+        got = float(np.asarray(_array(_run(expected_fid, _FID_LIBRARY, *args), "expected FID")).reshape(()))
+        expect(np.isfinite(got), f"expected_fid{args} is not finite")
+        return got
 
-
-def _seed_pairs_by_search(variant: np.ndarray, full: np.ndarray, half_width: float) -> int:
-    from scipy import stats
-
-    spread = float(np.std(variant - full, ddof=1))
-    n = max(2, int((stats.norm.ppf(0.975) * spread / half_width) ** 2))  # t > z: no smaller n can do
-    while stats.t.ppf(0.975, n - 1) * spread / np.sqrt(n) > half_width:
-        n += 1
-    return n
+    for mu1, s1, mu2, s2, n in ((1.0, 2.0, -0.5, 0.5, 5), (0.2, 0.7, 0.1, 0.9, 40)):
+        expect(abs(value(mu1, s1, mu2, s2, n) - value(mu2, s2, mu1, s1, n)) < 1e-9,
+               f"expected_fid({mu1}, {s1}, {mu2}, {s2}, n={n}) should not change when the two distributions swap")
+    for n in (2, 10, 100):
+        expect(value(0.0, 1.0, 0.0, 1.0, n) > 0, f"expected_fid(0, 1, 0, 1, n={n}) should be positive: two samples "
+                                                   "of one distribution differ")
+    expect(value(0.0, 1.0, 0.0, 1.0, 100) < value(0.0, 1.0, 0.0, 1.0, 10), "more draws should bring two samples of "
+                                                                           "one distribution closer")
+    expect_close(value(1.0, 2.0, -0.5, 0.5, 10**6), (1.0 + 0.5) ** 2 + (2.0 - 0.5) ** 2,
+                 "expected_fid(1, 2, -0.5, 0.5, n=10**6) (the FID of the two distributions, Eq. 13)", atol=1e-3)
 
 
 def check_seed_pairs(seed_pairs: Callable[[Any, Any, float], int]) -> None:
     """``seed_pairs(pilot_variant [k], pilot_full [k], half_width)`` -> the smallest number ``n >= 2`` of seed
     pairs (seed i trains both models) for which the two-sided 95% t-interval of the mean paired log-FID
     difference has half-width at most ``half_width``, planning with the spread of the pilot's differences
-    (sample std, ddof=1). Checked by a search over n."""
-    rng = np.random.default_rng(18)
-    cases = []
-    for k, rho, spread in ((4, 0.9, 0.1), (5, 0.0, 0.08), (3, 0.95, 0.2), (6, 0.5, 0.05), (8, 0.8, 0.15)):
-        shared = rng.normal(size=k)
-        full = 3.0 + spread * shared
-        variant = 3.1 + spread * (rho * shared + np.sqrt(1 - rho**2) * rng.normal(size=k))
-        for half_width in (0.3, 0.1, 0.05, 0.02):
-            cases.append((variant, full, half_width))
+    (sample std, ddof=1): an integer, at least 2, 2 when the differences do not vary, and never fewer pairs for
+    a narrower interval."""
     switched = ("smlib.ablation.ratio_interval", "smlib.metrics.bootstrap_ci")
-    for variant, full, half_width in cases:
-        expected = _seed_pairs_by_search(variant, full, half_width)
-        got = _run(seed_pairs, switched, variant.copy(), full.copy(), half_width)
-        expect(int(got) == expected, f"seed_pairs(pilot of {len(full)} pairs, std of the differences "
-                                     f"{np.std(variant - full, ddof=1):.4f}, half_width={half_width}): expected "
-                                     f"{expected}, got {got}")
-
-
-def _ancestral_moments(betas: np.ndarray, mean: float, std: float) -> tuple[float, float]:
-    """Mean and variance of ancestral DDPM's output (``sigma_t^2 = beta_t``, the exact denoiser) for the 1-D
-    target ``N(mean, std^2)``: each step is ``x_{t-1} = slope_t x_t + offset_t + sqrt(beta_t) z`` (the
-    posterior mean at ``E[x0 | x_t]``, linear in ``x_t``), so the moments of ``x_T ~ N(0, 1)`` are carried
-    down the chain exactly; the output is ``E[x0 | x_1]`` of the last step."""
-    alpha_bar = np.cumprod(1 - betas)
-    before = np.concatenate([[1.0], alpha_bar[:-1]])
-    m, v = 0.0, 1.0  # the moments of x_t
-    for t in range(len(betas) - 1, -1, -1):
-        a = np.sqrt(alpha_bar[t])
-        gain = a * std**2 / (alpha_bar[t] * std**2 + 1 - alpha_bar[t])  # E[x0 | x_t] = mean + gain (x_t - a mean)
-        if t == 0:
-            return mean + gain * (m - a * mean), gain**2 * v
-        to_x0 = betas[t] * np.sqrt(before[t]) / (1 - alpha_bar[t])
-        to_xt = (1 - before[t]) * np.sqrt(1 - betas[t]) / (1 - alpha_bar[t])
-        slope, offset = to_x0 * gain + to_xt, to_x0 * mean * (1 - gain * a)
-        m, v = slope * m + offset, slope**2 * v + betas[t]
-    raise AssertionError("unreachable")
+    full = 3.0 + np.arange(5) / 8
+    got = _run(seed_pairs, switched, full + 0.125, full.copy(), 0.01)
+    expect(int(got) == 2, f"seed_pairs: pilot differences all 0.125 (spread 0): expected 2 pairs, got {got}")
+    rng = np.random.default_rng(18)
+    for k in (4, 6):
+        full = 3.0 + 0.1 * rng.normal(size=k)
+        variant = full + 0.1 + 0.1 * rng.normal(size=k)
+        counts = []
+        for half_width in (0.3, 0.1, 0.05, 0.02):
+            got = _run(seed_pairs, switched, variant.copy(), full.copy(), half_width)
+            expect(float(got) == int(got) and int(got) >= 2, f"seed_pairs(..., {half_width}) should be an integer >= 2, "
+                                                             f"got {got}")
+            counts.append(int(got))
+        expect(counts == sorted(counts) and counts[-1] > counts[0],
+               f"seed_pairs for half-widths 0.3, 0.1, 0.05, 0.02: {counts}; a narrower interval needs more pairs")
 
 
 #: Targets of check_schedule_design: (mean, std) of three 1-D Gaussians, wide to narrow.
 DESIGN_TARGETS = ((-0.5, 0.4), (0.7, 0.15), (0.0, 0.05))
+_DESIGN = (*_SCHEDULES, *_SAMPLERS, "smlib.toy.GaussianMixtureDenoiser.sample")
 
 
-def check_schedule_design(design: Callable[[], Any], steps: int = 20, tolerance: float = 0.1) -> None:
+def check_schedule_design(design: Callable[[], Any], steps: int = 20) -> None:
     """``design()`` -> ``betas [steps]`` in (0, 1) with ``alpha_bar_T <= 1e-3`` (the chain starts from noise) for
     which ancestral DDPM (``sigma_t^2 = beta_t``) with the EXACT denoiser reproduces each target of
-    ``DESIGN_TARGETS``: the output's std within ``tolerance`` of the target's (relative). Measured here by
-    the exact recursion of the sampler's mean and variance."""
-    switched = (*_SCHEDULES, *_SAMPLERS, "smlib.toy.GaussianMixtureDenoiser.sample")
-    betas = _array(_run(design, switched), "the designed betas").reshape(-1)
+    ``DESIGN_TARGETS``: the output's std within 10% of the target's. Checked here: the count, the range and
+    the end in noise (the hidden test measures the sampler's output)."""
+    betas = _array(_run(design, _DESIGN), "the designed betas").reshape(-1)
     expect(betas.shape == (steps,), f"design() should return {steps} betas, got {betas.shape[0]}")
     expect(bool(np.all((betas > 0) & (betas < 1))), f"every beta must lie in (0, 1); got {betas.min():.3g} to {betas.max():.3g}")
     alpha_bar_T = float(np.prod(1 - betas))
     expect(alpha_bar_T <= 1e-3, f"alpha_bar_T = {alpha_bar_T:.3g}: the chain must end in noise (alpha_bar_T <= 1e-3), "
                                 "or x_T ~ N(0, 1) is not what the forward process gives")
-    for mean, std in DESIGN_TARGETS:
-        m, v = _ancestral_moments(betas, mean, std)
-        ratio = np.sqrt(v) / std
-        expect(abs(m - mean) < 1e-3 and abs(ratio - 1) <= tolerance,
-               f"target N({mean}, {std}^2): the sampler's output is N({m:.4f}, {np.sqrt(v):.4f}^2), its std "
-               f"{ratio:.3f} times the target's (allowed: 1 +- {tolerance})")

@@ -25,6 +25,9 @@ from course.checks import (
     _random_classifiers, _Recorder, _RESBLOCK, _resblock_parameters, _run, _SAMPLERS, _SCHEDULES,
     _SDEDIT, _study_inputs, _tiny_denoiser, _TOTAL_LOSS, _toy_styles, _TRAIN_STEP, unavailable,
     _VARIANT, VARIANT_RUNS, _WINDOWING)
+from course.checks import (
+    _CHOOSE_T0, _DESIGN, DESIGN_TARGETS, _FK_LIBRARY, _ground_feet, _ground_value, _jump_pair, _quat_matrix,
+    _reference_fk, _run_test, _train_step, _transfer_records)
 
 
 def check_schedules(schedule: Callable[[str, int], dict]) -> None:
@@ -999,3 +1002,317 @@ def check_leave_style_out(leave_out: Callable[..., Any]) -> None:
     except ValueError:
         return
     raise ExerciseError("leave_out(data, 'sleepy') should raise ValueError for an unknown style")
+
+
+# ----------------------------------------------------------------------------------------------
+# Exercises that ask for a derivation, a test, a design or a prediction (one per notebook)
+# ----------------------------------------------------------------------------------------------
+
+
+def _fk_variant(bug: str | None) -> Callable[..., np.ndarray]:
+    """Forward kinematics ``fk(rotations [F, J, 4], root [F, 3], offsets [J, 3], parents) -> [F, J, 3]``,
+    one joint at a time; ``bug`` plants one of the mistakes a test must catch (None: the right one)."""
+    def fk(rotations: Any, root: Any, offsets: Any, parents: Any) -> np.ndarray:
+        rotations, root, offsets = (np.asarray(v, np.float64) for v in (rotations, root, offsets))
+        if bug == "conjugate":
+            rotations = rotations * np.array([1.0, -1.0, -1.0, -1.0])
+        local = _quat_matrix(rotations)
+        frames, joints = rotations.shape[:2]
+        glob, pos = np.zeros((frames, joints, 3, 3)), np.zeros((frames, joints, 3))
+        for j, p in enumerate(parents):
+            if p < 0:
+                glob[:, j], pos[:, j] = local[:, j], (0.0 if bug == "no_root" else root)
+                continue
+            glob[:, j] = local[:, j] @ glob[:, p] if bug == "order" else glob[:, p] @ local[:, j]
+            turn = {"own_rotation": glob[:, j], "local_only": local[:, p]}.get(bug, glob[:, p])
+            pos[:, j] = pos[:, p] + np.einsum("fij,j->fi", turn, offsets[j])
+        return pos
+
+    fk.__name__ = f"fk_{bug}"
+    return fk
+
+
+#: The mistakes check_fk_test plants, and what each does.
+FK_BUGS = {"own_rotation": "each bone turned by its own joint's global rotation instead of its parent's",
+           "order": "global rotations composed as R_local G_parent instead of G_parent R_local",
+           "no_root": "the root translation dropped",
+           "conjugate": "every rotation applied the other way round (q* instead of q)",
+           "local_only": "each bone turned by its parent's LOCAL rotation only (no chain)"}
+
+
+def check_fk_test(test: Callable[[Callable[..., Any]], None]) -> None:
+    """``test(fk)`` passes on a right forward kinematics and fails on each of five planted bugs (``FK_BUGS``)."""
+    failure = _run_test(test, _reference_fk, _FK_LIBRARY)
+    expect(failure is None, f"your test fails on a CORRECT forward kinematics: {failure}")
+    missed = [f"{bug} ({what})" for bug, what in FK_BUGS.items() if _run_test(test, _fk_variant(bug), _FK_LIBRARY) is None]
+    expect(not missed, f"your test passes {len(missed)} of {len(FK_BUGS)} buggy versions: {'; '.join(missed)}")
+
+
+def _jump_moments(betas: np.ndarray, s: int, t: int) -> tuple[float, float]:
+    """Scale and std of x_t given x_s, by composing the one-step kernels one at a time (s < t, or s = -1: x_0)."""
+    scale, var = 1.0, 0.0
+    for k in range(s + 1, t + 1):
+        scale, var = scale * np.sqrt(1 - betas[k]), (1 - betas[k]) * var + betas[k]
+    return scale, float(np.sqrt(var))
+
+
+def check_jump(jump: Callable[[Any, int, int], tuple[Any, Any]]) -> None:
+    """``jump(betas, s, t)`` -> ``(scale, std)`` of ``q(x_t | x_s)``, checked against the kernels of every step
+    between ``s`` and ``t`` composed one by one, on three schedules."""
+    u = np.arange(101) / 100
+    f = np.cos((u + 0.008) / 1.008 * np.pi / 2) ** 2
+    schedules = {"linear, 1000 steps": np.linspace(1e-4, 0.02, 1000), "cosine, 100 steps": np.minimum(1 - f[1:] / f[:-1], 0.999),
+                 "random, 60 steps": np.random.default_rng(8).uniform(1e-3, 0.2, 60)}
+    for name, betas in schedules.items():
+        T = len(betas)
+        for s, t in ((-1, 0), (-1, T - 1), (0, 1), (0, T // 2), (T // 3, T // 3 + 1), (T // 4, T - 1), (T - 2, T - 1)):
+            scale, std = _jump_moments(betas, s, t)
+            got = _jump_pair(jump, betas, s, t)
+            expect_close(np.array(got[0]), scale, f"the scale of q(x_{t} | x_{s}), {name}", atol=1e-10, rtol=1e-8)
+            expect_close(np.array(got[1]), std, f"the std of q(x_{t} | x_{s}), {name}", atol=1e-10, rtol=1e-8)
+
+
+def check_loss_weights(weights: Callable[[Any], tuple[Any, Any]]) -> None:
+    """``weights(alpha_bar [T])`` -> ``(w_eps, w_v)``: checked by converting perturbed estimates and measuring the
+    ratio of the squared errors at seven levels of the linear schedule."""
+    alpha_bar = np.cumprod(1 - np.linspace(1e-4, 0.02, 1000))
+    switched = (*_SCHEDULES, "smlib.diffusion.Diffusion.snr", "smlib.diffusion.to_x0_eps", "smlib.diffusion.from_x0",
+                "smlib.models.Denoiser.loss_weight", "smlib.models.Denoiser.preconditioning")
+    got = _run(weights, switched, torch.tensor(alpha_bar))
+    expect(isinstance(got, (tuple, list)) and len(got) == 2, "weights(alpha_bar) should return (w_eps, w_v)")
+    rng = np.random.default_rng(9)
+    t = np.array([0, 3, 50, 250, 500, 800, 999])
+    a, b = np.sqrt(alpha_bar[t])[:, None], np.sqrt(1 - alpha_bar[t])[:, None]
+    x0, eps = rng.normal(size=(len(t), 16)), rng.normal(size=(len(t), 16))
+    x_t = a * x0 + b * eps
+    x0_hat = x0 + 0.3 * rng.normal(size=x0.shape)
+    eps_hat = (x_t - a * x0_hat) / b  # the eps prediction that gives x0_hat (Eq. 8 solved for eps)
+    v, v_hat = a * eps - b * x0, a * eps_hat - b * x0_hat
+    x_err = ((x0_hat - x0) ** 2).sum(1)
+    for label, value, measured in (("w_eps", got[0], ((eps_hat - eps) ** 2).sum(1) / x_err),
+                                   ("w_v", got[1], ((v_hat - v) ** 2).sum(1) / x_err)):
+        value = _array(value, label)
+        expect(value.shape == alpha_bar.shape, f"{label} should have shape {alpha_bar.shape}, got {value.shape}")
+        expect_close(value[t], measured, f"{label} at t = {t.tolist()} (the measured ratio of squared errors)",
+                     atol=1e-9, rtol=1e-7)
+
+
+def _receptive_field_by_gradient(layers: list[tuple[int, int]]) -> int:
+    """How many input frames one output frame of a conv chain depends on, from autograd."""
+    x = torch.zeros(1, 1, 512, dtype=torch.float64, requires_grad=True)
+    h = x
+    for kernel, stride in layers:
+        h = torch.nn.functional.conv1d(h, torch.ones(1, 1, kernel, dtype=torch.float64), stride=stride)
+    h[0, 0, h.shape[-1] // 2].backward()
+    hit = torch.nonzero(x.grad[0, 0]).flatten()
+    return int(hit[-1] - hit[0] + 1)
+
+
+def check_block_facts(parameters: Callable[[int, int, int], int], receptive_field: Callable[[list], int]) -> None:
+    """The parameter counts against the block's tensors, and the receptive fields against autograd on the chain."""
+    generator = torch.Generator().manual_seed(0)
+    for c_in, c_out, cond_dim in ((16, 32, 24), (32, 32, 24), (24, 12, 10), (64, 128, 256)):
+        expected = sum(v.numel() for v in _resblock_parameters(c_in, c_out, cond_dim, generator).values())
+        got = _run(parameters, _RESBLOCK, c_in, c_out, cond_dim)
+        expect(int(got) == expected, f"parameters({c_in}, {c_out}, {cond_dim}): expected {expected}, got {got}")
+    chains = ([(3, 1)], [(3, 1), (3, 1)], [(3, 1)] * 5, [(3, 1), (3, 2), (3, 1)], [(3, 2), (3, 2), (3, 2), (3, 1)],
+              [(4, 2), (4, 2), (3, 1)], [(3, 1), (3, 1), (3, 2), (3, 1), (3, 1), (3, 2), (3, 1), (3, 1)], [(1, 1), (5, 3), (2, 1)])
+    for layers in chains:
+        expected = _receptive_field_by_gradient(layers)
+        got = _run(receptive_field, _RESBLOCK, list(layers))
+        expect(int(got) == expected, f"receptive_field({layers}): expected {expected} frames, got {got}")
+
+
+def check_ground_penalty(penalty: Callable[[Any, float], Any]) -> None:
+    """The penalty's gradient moves no foot horizontally and no foot above the floor, a deeper foot costs more,
+    and a batch repeated twice costs the same (a mean, not a sum)."""
+    feet, sunk, floor, below = _ground_feet()
+    hurt, grad = _ground_value(penalty, sunk, floor)
+    mask = np.zeros(sunk.shape[:3], bool)
+    for index in below:
+        mask[index] = True
+    expect(bool(np.all(grad[mask][:, 1] < 0)), "the gradient must lift every foot below the floor")
+    expect(np.abs(grad[..., [0, 2]]).max() < 1e-12, "the penalty must not move feet horizontally (d/dx = d/dz = 0)")
+    expect(np.abs(grad[~mask]).max() < 1e-12, "the penalty must not move feet that are above the floor")
+    deeper = sunk.copy()
+    deeper[1, 7, 2, 1] -= 0.1
+    expect(_ground_value(penalty, deeper, floor)[0] > hurt, "a deeper foot must cost more")
+    twice, _ = _ground_value(penalty, np.concatenate([sunk, sunk]), floor)
+    expect(abs(twice - hurt) < 1e-9 * max(1.0, abs(hurt)), f"a batch repeated twice should cost the same (a mean): "
+                                                           f"{hurt:.6g} once, {twice:.6g} twice")
+
+
+def _train_step_variant(bug: str) -> Callable[..., float]:
+    """``train_step(model, ema, x0, optimizer, alpha_bar, decay, generator) -> loss``: one eps-prediction
+    step with an EMA, with ``bug`` planted (one of ``TRAIN_STEP_BUGS``)."""
+    def train_step(model: Any, ema: list, x0: torch.Tensor, optimizer: Any, alpha_bar: torch.Tensor, decay: float,
+                   generator: torch.Generator) -> float:
+        t = torch.randint(0, len(alpha_bar), (x0.shape[0],), generator=generator)
+        noise = torch.randn(x0.shape, generator=generator)
+        level = (t + 1).clamp(max=len(alpha_bar) - 1) if bug == "level_off_by_one" else t
+        a = alpha_bar[level].sqrt().to(x0.dtype).reshape(-1, *[1] * (x0.dim() - 1))
+        b = (1 - alpha_bar[level]).sqrt().to(x0.dtype).reshape(-1, *[1] * (x0.dim() - 1))
+        loss = (model(a * x0 + b * noise, t) - (x0 if bug == "x0_target" else noise)).square().mean()
+
+        def update_ema() -> None:
+            keep = 1 - decay if bug == "decay_swapped" else decay
+            with torch.no_grad():
+                for e, p in zip(ema, model.parameters()):
+                    e.mul_(keep).add_(p.detach(), alpha=1 - keep)
+
+        if bug != "no_zero_grad":
+            optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if bug == "ema_first":
+            update_ema()
+        optimizer.step()
+        if bug != "ema_first":
+            update_ema()
+        return float(loss.detach())
+
+    train_step.__name__ = f"train_step_{bug}"
+    return train_step
+
+
+#: The mistakes check_train_step_test plants, and what each does.
+TRAIN_STEP_BUGS = {"ema_first": "the EMA updated before the optimiser step (it averages stale weights)",
+                   "no_zero_grad": "no zero_grad: each step's gradient is added to the last one's",
+                   "level_off_by_one": "x_t diffused to level t + 1 while the model is told t",
+                   "x0_target": "the loss compares the prediction with x0 instead of the noise",
+                   "decay_swapped": "the EMA keeps 1 - decay of the old average instead of decay"}
+
+
+def check_train_step_test(test: Callable[[Callable[..., float]], None]) -> None:
+    """``test(train_step)`` passes on a right step and fails on each of five planted bugs (``TRAIN_STEP_BUGS``)."""
+    failure = _run_test(test, _train_step, _TRAIN_STEP)
+    expect(failure is None, f"your test fails on a CORRECT training step: {failure}")
+    missed = [f"{bug} ({what})" for bug, what in TRAIN_STEP_BUGS.items()
+              if _run_test(test, _train_step_variant(bug), _TRAIN_STEP) is None]
+    expect(not missed, f"your test passes {len(missed)} of {len(TRAIN_STEP_BUGS)} buggy steps: {'; '.join(missed)}")
+
+
+def _choose_t0_by_brute_force(records: list[dict], method: str, ceiling: float) -> float | None:
+    best = None
+    for t0 in sorted({r["t0"] for r in records if r["method"] == method}):
+        rows = [r for r in records if r["method"] == method and r["t0"] == t0 and not r["same_style"]]
+        if not rows:
+            continue
+        hit = sum(r["style_correct"] for r in rows) / len(rows)
+        kept = sum(r["contact_f1"] for r in rows) / len(rows)
+        if hit >= ceiling and (best is None or kept > best[1]):
+            best = (t0, kept)
+    return None if best is None else best[0]
+
+
+def check_choose_t0(choose: Callable[[list, str, float], Any]) -> None:
+    """``choose(records, method, ceiling)`` against a brute-force search, on made-up records at four ceilings
+    and on the committed evaluation of the pretrained model."""
+    import json
+
+    from smlib.config import repo_root
+
+    rng = np.random.default_rng(16)
+    cases = []
+    for _ in range(6):
+        records = _transfer_records(rng, (0.1, 0.25, 0.4, 0.5, 0.75, 0.9), ("sdedit", "inversion"))
+        for ceiling in (0.3, 0.5, 0.62, 0.99):
+            cases.append((records, "sdedit", ceiling))
+    path = repo_root() / "results" / "transfer_pretrained_cpu.json"
+    if path.is_file():
+        table = json.loads(path.read_text())
+        for method in ("sdedit", "inversion"):
+            cases.append((table["clips"], method, table["style_accuracy_real"]))
+    for records, method, ceiling in cases:
+        expected = _choose_t0_by_brute_force(records, method, ceiling)
+        got = _run(choose, _CHOOSE_T0, [dict(r) for r in records], method, ceiling)
+        ok = (got is None) if expected is None else (got is not None and abs(float(got) - expected) < 1e-12)
+        expect(ok, f"choose(records, {method!r}, ceiling={ceiling:.3g}) on {len(records)} records: expected "
+                   f"{expected}, got {got}")
+
+
+def _chi_mean(df: int) -> float:
+    """E[sqrt(X / df)] for X ~ chi^2_df, by quadrature of the chi-square density."""
+    from scipy import integrate
+    from scipy.special import gammaln
+
+    log_norm = df / 2 * np.log(2) + gammaln(df / 2)
+    spread = 12 * np.sqrt(2 * df)  # the density is negligible further than 12 sd from its mean df
+    low, high = max(0.0, df - spread), df + spread + 60
+    value, _ = integrate.quad(lambda x: np.sqrt(x / df) * np.exp((df / 2 - 1) * np.log(x) - x / 2 - log_norm)
+                              if x > 0 else 0.0, low, high, points=[df], limit=400)
+    return float(value)
+
+
+def check_fid_expectation(expected_fid: Callable[[float, float, float, float, int], float]) -> None:
+    """``expected_fid(mu1, s1, mu2, s2, n)`` against the moments of the sample mean and the sample std (the
+    latter by quadrature of the chi-square density)."""
+    cases = ((0.0, 1.0, 0.0, 1.0, 2), (0.0, 1.0, 0.0, 1.0, 10), (1.0, 2.0, -0.5, 0.5, 5), (3.0, 1.0, 3.0, 3.0, 3),
+             (0.2, 0.7, 0.1, 0.9, 40), (0.0, 1.0, 1.0, 1.0, 1000))
+    for mu1, s1, mu2, s2, n in cases:
+        c = _chi_mean(n - 1)  # E[sample std] / s
+        expected = (mu1 - mu2) ** 2 + (s1**2 + s2**2) / n + s1**2 + s2**2 - 2 * c * c * s1 * s2
+        got = _run(expected_fid, _FID_LIBRARY, mu1, s1, mu2, s2, n)
+        expect_close(np.asarray(_array(got, "expected FID")).reshape(()), expected,
+                     f"expected_fid({mu1}, {s1}, {mu2}, {s2}, n={n})", atol=1e-7, rtol=1e-6)
+
+
+def _seed_pairs_by_search(variant: np.ndarray, full: np.ndarray, half_width: float) -> int:
+    from scipy import stats
+
+    spread = float(np.std(variant - full, ddof=1))
+    n = max(2, int((stats.norm.ppf(0.975) * spread / half_width) ** 2))  # t > z: no smaller n can do
+    while stats.t.ppf(0.975, n - 1) * spread / np.sqrt(n) > half_width:
+        n += 1
+    return n
+
+
+def check_seed_pairs(seed_pairs: Callable[[Any, Any, float], int]) -> None:
+    """``seed_pairs(pilot_variant, pilot_full, half_width)`` against a search over n, on 20 pilots."""
+    rng = np.random.default_rng(18)
+    cases = []
+    for k, rho, spread in ((4, 0.9, 0.1), (5, 0.0, 0.08), (3, 0.95, 0.2), (6, 0.5, 0.05), (8, 0.8, 0.15)):
+        shared = rng.normal(size=k)
+        full = 3.0 + spread * shared
+        variant = 3.1 + spread * (rho * shared + np.sqrt(1 - rho**2) * rng.normal(size=k))
+        for half_width in (0.3, 0.1, 0.05, 0.02):
+            cases.append((variant, full, half_width))
+    switched = ("smlib.ablation.ratio_interval", "smlib.metrics.bootstrap_ci")
+    for variant, full, half_width in cases:
+        expected = _seed_pairs_by_search(variant, full, half_width)
+        got = _run(seed_pairs, switched, variant.copy(), full.copy(), half_width)
+        expect(int(got) == expected, f"seed_pairs(pilot of {len(full)} pairs, std of the differences "
+                                     f"{np.std(variant - full, ddof=1):.4f}, half_width={half_width}): expected "
+                                     f"{expected}, got {got}")
+
+
+def _ancestral_moments(betas: np.ndarray, mean: float, std: float) -> tuple[float, float]:
+    """Mean and variance of ancestral DDPM's output (``sigma_t^2 = beta_t``, the exact denoiser) for the 1-D
+    target ``N(mean, std^2)``: each step is ``x_{t-1} = slope_t x_t + offset_t + sqrt(beta_t) z`` (the
+    posterior mean at ``E[x0 | x_t]``, linear in ``x_t``), so the moments of ``x_T ~ N(0, 1)`` are carried
+    down the chain exactly; the output is ``E[x0 | x_1]`` of the last step."""
+    alpha_bar = np.cumprod(1 - betas)
+    before = np.concatenate([[1.0], alpha_bar[:-1]])
+    m, v = 0.0, 1.0  # the moments of x_t
+    for t in range(len(betas) - 1, -1, -1):
+        a = np.sqrt(alpha_bar[t])
+        gain = a * std**2 / (alpha_bar[t] * std**2 + 1 - alpha_bar[t])  # E[x0 | x_t] = mean + gain (x_t - a mean)
+        if t == 0:
+            return mean + gain * (m - a * mean), gain**2 * v
+        to_x0 = betas[t] * np.sqrt(before[t]) / (1 - alpha_bar[t])
+        to_xt = (1 - before[t]) * np.sqrt(1 - betas[t]) / (1 - alpha_bar[t])
+        slope, offset = to_x0 * gain + to_xt, to_x0 * mean * (1 - gain * a)
+        m, v = slope * m + offset, slope**2 * v + betas[t]
+    raise AssertionError("unreachable")
+
+
+def check_schedule_design(design: Callable[[], Any], steps: int = 20, tolerance: float = 0.1) -> None:
+    """``design()``'s betas: the sampler's output for each target of ``DESIGN_TARGETS``, measured by the exact
+    recursion of its mean and variance, has the target's mean and its std within ``tolerance`` (relative)."""
+    betas = _array(_run(design, _DESIGN), "the designed betas").reshape(-1)
+    expect(betas.shape == (steps,), f"design() should return {steps} betas, got {betas.shape[0]}")
+    for mean, std in DESIGN_TARGETS:
+        m, v = _ancestral_moments(betas, mean, std)
+        ratio = np.sqrt(v) / std
+        expect(abs(m - mean) < 1e-3 and abs(ratio - 1) <= tolerance,
+               f"target N({mean}, {std}^2): the sampler's output is N({m:.4f}, {np.sqrt(v):.4f}^2), its std "
+               f"{ratio:.3f} times the target's (allowed: 1 +- {tolerance})")

@@ -283,8 +283,6 @@ def test_release_holds_no_solution_hidden_test_or_teachers_answer(release):
         leaked.unlink()
 
 
-@pytest.mark.xfail(strict=True, reason="course/checks.py shares lines with the solutions of the newest exercises "
-                                       "(e.g. 'alpha_bar = np.cumprod(1 - betas)'); passes once they move to course/hidden.py")
 def test_release_self_checks_hold_no_line_of_a_solution(release):
     assert [p for p in release_problems(release, ROOT) if p.startswith(str(release / "course" / "checks.py"))] == []
 
