@@ -59,53 +59,43 @@ def points(cell: dict) -> float:
     return 1.0
 
 
+def _strip_blocks(source: str, begin: str, end: str, replacement: str | None) -> str:
+    """``source`` without its ``begin`` ... ``end`` blocks (markers included); with ``replacement``,
+    each block becomes that line at the block's indentation. Nested or unbalanced markers raise."""
+    out: list[str] = []
+    inside = False
+    for number, line in enumerate(source.splitlines(), 1):
+        marker = line.strip()
+        if marker == begin:
+            if inside:
+                raise SmlibError(f"line {number}: nested '{begin}'")
+            inside = True
+            if replacement is not None:
+                out.append(line[: len(line) - len(line.lstrip())] + replacement)
+        elif marker == end:
+            if not inside:
+                raise SmlibError(f"line {number}: '{end}' without '{begin}'")
+            inside = False
+        elif not inside:
+            out.append(line)
+    if inside:
+        raise SmlibError(f"'{begin}' without '{end}'")
+    return "\n".join(out)
+
+
 def strip_solution(source: str) -> str:
     """Replace each BEGIN/END SOLUTION block by an indented ``raise NotImplementedError``.
 
     A solution cell without markers is replaced whole.
     """
-    lines = source.splitlines()
-    if not any(line.strip() in (BEGIN, END) for line in lines):
+    if not any(line.strip() in (BEGIN, END) for line in source.splitlines()):
         return "# YOUR ANSWER HERE\n" + STUB
-    out: list[str] = []
-    inside = False
-    for number, line in enumerate(lines, 1):
-        marker = line.strip()
-        if marker == BEGIN:
-            if inside:
-                raise SmlibError(f"line {number}: nested '{BEGIN}'")
-            inside = True
-            out.append(line[: len(line) - len(line.lstrip())] + STUB)
-        elif marker == END:
-            if not inside:
-                raise SmlibError(f"line {number}: '{END}' without '{BEGIN}'")
-            inside = False
-        elif not inside:
-            out.append(line)
-    if inside:
-        raise SmlibError(f"'{BEGIN}' without '{END}'")
-    return "\n".join(out)
+    return _strip_blocks(source, BEGIN, END, STUB)
 
 
 def strip_hidden_tests(source: str) -> str:
     """Remove each BEGIN/END HIDDEN TESTS block (markers included), as nbgrader's release does."""
-    out: list[str] = []
-    inside = False
-    for number, line in enumerate(source.splitlines(), 1):
-        marker = line.strip()
-        if marker == BEGIN_HIDDEN:
-            if inside:
-                raise SmlibError(f"line {number}: nested '{BEGIN_HIDDEN}'")
-            inside = True
-        elif marker == END_HIDDEN:
-            if not inside:
-                raise SmlibError(f"line {number}: '{END_HIDDEN}' without '{BEGIN_HIDDEN}'")
-            inside = False
-        elif not inside:
-            out.append(line)
-    if inside:
-        raise SmlibError(f"'{BEGIN_HIDDEN}' without '{END_HIDDEN}'")
-    return "\n".join(out)
+    return _strip_blocks(source, BEGIN_HIDDEN, END_HIDDEN, None)
 
 
 def solution_lines(source: str) -> int:
