@@ -11,20 +11,12 @@ from scipy import stats
 from smlib.diffusion import ClassifierFreeGuidance, Diffusion, cosine_beta_schedule, drop_labels, linear_beta_schedule
 from smlib.errors import SmlibError
 from smlib.toy import GaussianMixtureDenoiser
+from toy_fixtures import diffusion, labelled, seeded  # noqa: F401 (fixtures)
 from smlib.xia import CONTENTS, STYLES
 
 NULL_STYLE, NULL_CONTENT = len(STYLES), len(CONTENTS)  # the labels one past the Xia ones
 
 F64 = torch.float64
-
-
-def seeded(seed: int) -> torch.Generator:
-    return torch.Generator().manual_seed(seed)
-
-
-@pytest.fixture(scope="module")
-def diffusion() -> Diffusion:
-    return Diffusion("linear", 1000)
 
 
 @pytest.fixture(scope="module")
@@ -301,13 +293,6 @@ def test_samplers_take_any_shape_return_heads_and_reproduce(diffusion):
 
 
 # --------------------------------------------------------------------------- guidance
-
-
-@pytest.fixture(scope="module")
-def labelled(diffusion):
-    """Four components labelled (style, content); style moves along x, content along y."""
-    return GaussianMixtureDenoiser(diffusion, means=[[-2, -2], [2, -2], [-2, 2], [2, 2]], stds=0.5,
-                                   labels=[[0, 0], [1, 0], [0, 1], [1, 1]], null_style=2, null_content=2)
 
 
 def test_guidance_scale_zero_is_the_conditional_model(labelled):

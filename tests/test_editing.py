@@ -14,13 +14,12 @@ import torch
 
 from smlib import editing
 from smlib.bvh import read_bvh, write_bvh
-from smlib.diffusion import Diffusion
 from smlib.errors import DataError, SmlibError
 from smlib.editing import style_transfer
 from smlib.normalize import Normalizer
-from smlib.toy import GaussianMixtureDenoiser
 from smlib.windows import make_windows
 from tiny import tiny_run
+from toy_fixtures import diffusion, labelled, seeded  # noqa: F401 (fixtures)
 
 SOURCE = "neutral_01_000.bvh"
 
@@ -253,22 +252,6 @@ def test_generate_long_drops_each_windows_last_frames_and_checks_trim(run):
     assert long.features.shape == (1, 100, 132) and long.seams == [44, 76]
     with pytest.raises(SmlibError, match="trim=40"):
         editing.generate_long(run, "proud", "walk", 100, window=48, overlap=12, trim=40)
-
-
-def seeded(seed: int) -> torch.Generator:
-    return torch.Generator().manual_seed(seed)
-
-
-@pytest.fixture(scope="module")
-def diffusion() -> Diffusion:
-    return Diffusion("linear", 1000)
-
-
-@pytest.fixture(scope="module")
-def labelled(diffusion):
-    """Four components labelled (style, content); style moves along x, content along y."""
-    return GaussianMixtureDenoiser(diffusion, means=[[-2, -2], [2, -2], [-2, 2], [2, 2]], stds=0.5,
-                                   labels=[[0, 0], [1, 0], [0, 1], [1, 1]], null_style=2, null_content=2)
 
 
 # ----------------------------------------------------------------------------------- style_transfer on a toy
